@@ -1,0 +1,1 @@
+"""The car-side phone's link: endpoint, schema, authentication."""

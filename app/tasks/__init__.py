@@ -1,0 +1,1 @@
+"""The asyncio tasks of the flight process: one loop per concern."""

@@ -1,0 +1,1 @@
+"""The MAVSDK adapter to PX4."""
