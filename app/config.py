@@ -21,6 +21,7 @@ from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, Settings
 from app.airframe import AirframeSettings
 from app.camera.config import CameraSettings
 from app.estimator.config import EstimatorSettings
+from app.flightlog.config import FlightLogSettings
 from app.guidance.config import GuidanceSettings, MissionSettings
 from app.phone_link.config import PhoneLinkSettings
 from app.settings_base import Section
@@ -59,6 +60,7 @@ class Settings(BaseSettings):
     camera: CameraSettings = Field(default_factory=CameraSettings)
     phone_link: PhoneLinkSettings = Field(default_factory=PhoneLinkSettings)
     log: LogSettings = Field(default_factory=LogSettings)
+    flightlog: FlightLogSettings = Field(default_factory=FlightLogSettings)
 
     @classmethod
     def settings_customise_sources(

@@ -1,0 +1,74 @@
+"""State layout of the relative-motion filter (paper eq. 1) and the estimate it publishes.
+
+x = [p_m, v_m, a_m, p_a, v_a, a_a] in NED (m = the drone, a = the AprilTag / pad), each
+3-D; further states (e.g. a GNSS bias) follow after index 18. Use the named slices,
+never bare numbers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from app.frames import FloatArray
+
+P_M = slice(0, 3)
+V_M = slice(3, 6)
+A_M = slice(6, 9)
+P_A = slice(9, 12)
+V_A = slice(12, 15)
+A_A = slice(15, 18)
+N_PAPER_STATES = 18
+
+
+@dataclass(frozen=True, slots=True)
+class Estimate:
+    """The filter's output at ``t_s``: state ``x`` (n,) and covariance ``P`` (n, n).
+
+    Guidance reads only these properties, so the state layout can grow behind them.
+    """
+
+    t_s: float
+    x: FloatArray
+    P: FloatArray
+
+    @property
+    def p_m_ned_m(self) -> FloatArray:
+        return self.x[P_M]
+
+    @property
+    def v_m_ned_m_s(self) -> FloatArray:
+        return self.x[V_M]
+
+    @property
+    def a_m_ned_m_s2(self) -> FloatArray:
+        return self.x[A_M]
+
+    @property
+    def p_a_ned_m(self) -> FloatArray:
+        return self.x[P_A]
+
+    @property
+    def v_a_ned_m_s(self) -> FloatArray:
+        return self.x[V_A]
+
+    @property
+    def a_a_ned_m_s2(self) -> FloatArray:
+        return self.x[A_A]
+
+    @property
+    def p_rel_ned_m(self) -> FloatArray:
+        """u = p_a - p_m: the line of sight from the drone to the pad (paper §4)."""
+        return np.asarray(self.x[P_A] - self.x[P_M])
+
+    @property
+    def v_rel_ned_m_s(self) -> FloatArray:
+        """u_dot = v_a - v_m."""
+        return np.asarray(self.x[V_A] - self.x[V_M])
+
+    @property
+    def P_rel_ned_m2(self) -> FloatArray:
+        """Covariance of u = p_a - p_m (3, 3)."""
+        P = self.P
+        return np.asarray(P[P_A, P_A] + P[P_M, P_M] - P[P_A, P_M] - P[P_M, P_A])

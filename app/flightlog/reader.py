@@ -1,0 +1,59 @@
+"""Read a flight log, including one cut short by a crash (no MCAP footer)."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from struct import error as struct_error
+from typing import Any
+
+from mcap.exceptions import McapError
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
+
+
+@dataclass(frozen=True, slots=True)
+class LogRecord:
+    """One logged message: topic, when it was true, when it arrived, and its fields."""
+
+    topic: str
+    t_s: float
+    t_arrival_s: float
+    payload: dict[str, Any]
+
+
+def log_parts(path: Path) -> list[Path]:
+    """The log file and its part files, in order."""
+    path = Path(path)
+    stem = path.name.removesuffix(".mcap")
+    parts = sorted(
+        path.parent.glob(f"{stem}.part*.mcap"),
+        key=lambda p: int(p.name.removesuffix(".mcap").rsplit(".part", 1)[1]),
+    )
+    return [path, *parts]
+
+
+def read_flight_log(path: Path, truncated_ok: bool = True) -> Iterator[LogRecord]:
+    """Yield every record of the log at ``path`` (and its part files) in file order.
+
+    A log whose writer was killed ends mid-record: with ``truncated_ok`` the readable
+    records are returned and the torn tail is ignored.
+    """
+    for part in log_parts(path):
+        channels: dict[int, str] = {}
+        with part.open("rb") as f:
+            reader = StreamReader(f)
+            try:
+                for record in reader.records:
+                    if isinstance(record, Channel):
+                        channels[record.id] = record.topic
+                    elif isinstance(record, Message):
+                        body = json.loads(record.data)
+                        t_s = float(body.pop("t_s"))
+                        t_arr = float(body.pop("t_arrival_s"))
+                        yield LogRecord(channels[record.channel_id], t_s, t_arr, body)
+            except (McapError, EOFError, ValueError, struct_error) as exc:
+                if not truncated_ok:
+                    raise ValueError(f"flight log {part} is damaged: {exc}") from exc
