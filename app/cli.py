@@ -42,8 +42,18 @@ def _settings(profile: str | Path | None) -> Settings:
 
 
 @cli.command("settings")
-def settings_cmd(profile: SettingsOpt = None) -> None:
-    """Validate and print the effective settings as JSON."""
+def settings_cmd(
+    profile: SettingsOpt = None,
+    reference: Annotated[
+        bool, typer.Option("--reference", help="Print the Markdown reference of every setting.")
+    ] = False,
+) -> None:
+    """Validate and print the effective settings as JSON (or the settings reference)."""
+    if reference:
+        from app.settings_doc import settings_reference
+
+        typer.echo(settings_reference(), nl=False)
+        return
     settings = _settings(profile)
     typer.echo(json.dumps(settings.model_dump(mode="json"), indent=2))
 
