@@ -1,0 +1,835 @@
+"""Rendered camera images: the pad with its tags on a car roof over a textured road.
+
+Ray casting on numpy/OpenCV, deterministic for a given ``numpy.random.Generator``:
+
+* every pixel's ray is precomputed from the camera's calibration (pinhole with
+  radial-tangential distortion, or Kannala-Brandt fisheye as ``cv2.fisheye`` defines it),
+  with OpenCV's pixel convention (integer coordinates at pixel centres), so the corners
+  that ``CameraModel.project`` gives for the true pose are the true corners of the image;
+* the rays meet the roof plane (the pad frame's z = 0), the car's lower body and the road;
+* textures are sampled with trilinear mip-mapping (box-filtered levels) so that distant
+  tags are area-averaged, not aliased;
+* then lighting (gain, offset, a gradient across the pad), optics blur, motion blur,
+  vignetting, shot and read noise.
+
+Frames: NED world, pad frame P (x forward along the car, y right, z down, origin at the
+pad's centre), OpenCV camera frames (app.frames).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from app.camera.capture import Frame
+from app.camera.config import CameraSettings, PadLayout
+from app.camera.detector import PixelPrediction, RawTag, TagBackend
+from app.camera.model import CameraModel, LensModel, load_calibration
+from app.camera.pad import pad_raster, tag_corners_pad
+from app.camera.pipeline import CameraPipeline, calibration_path
+from app.frames import (
+    FloatArray,
+    R_ned_from_body,
+    R_ned_from_bottom_cam,
+    R_ned_from_gimbal_cam,
+)
+from app.measurements import CameraId, TagDetection
+
+Image = NDArray[np.uint8]
+
+
+def R_ned_from_pad(heading_rad: float) -> FloatArray:
+    """Pad frame to NED for a level car heading ``heading_rad`` (clockwise from north)."""
+    return R_ned_from_body(0.0, 0.0, heading_rad)
+
+
+@dataclass(frozen=True, slots=True)
+class RenderOptions:
+    """Photometric options. Grey levels are 0..255."""
+
+    gain: float = 1.0
+    offset: float = 0.0
+    light_gradient: float = 0.15
+    """Relative change of illumination across the pad (uneven light)."""
+    light_direction_rad: float = 0.7
+    """Direction of the gradient in the pad's x-y plane."""
+    blur_sigma_px: float = 0.6
+    """Gaussian optics blur (0 = none)."""
+    motion_blur_px: tuple[float, float] = (0.0, 0.0)
+    """Linear motion blur during the exposure, image (dx, dy) [px]."""
+    vignetting: float = 0.25
+    """Relative darkening at the image corners."""
+    read_noise: float = 2.0
+    """Additive Gaussian noise sigma [grey levels]."""
+    shot_noise: float = 0.15
+    """Signal-dependent noise: sigma = shot_noise * sqrt(level)."""
+    sky_level: float = 230.0
+    with_road: bool = True
+
+
+@dataclass(frozen=True, slots=True)
+class CameraPose:
+    """A camera in the world: optical centre in NED [m] and R^N_cam."""
+
+    p_ned_m: FloatArray
+    R_ned_from_cam: FloatArray
+
+
+@dataclass(frozen=True, slots=True)
+class PadPose:
+    """The pad in the world: centre in NED [m] and R^N_P."""
+
+    p_ned_m: FloatArray
+    R_ned_from_pad: FloatArray
+    heading_rad: float = 0.0
+
+
+def _mip_levels(tex: NDArray[np.float32], n_levels: int) -> list[NDArray[np.float32]]:
+    """Box-filtered pyramid, each level half the previous one, centre-aligned."""
+    levels = [tex]
+    for _ in range(n_levels - 1):
+        prev = levels[-1]
+        h, w = prev.shape
+        if h < 4 or w < 4:
+            break
+        h2, w2 = h // 2, w // 2
+        small = cv2.resize(prev[: 2 * h2, : 2 * w2], (w2, h2), interpolation=cv2.INTER_AREA)
+        levels.append(np.asarray(small, dtype=np.float32))
+    return levels
+
+
+@dataclass
+class Scene:
+    """Roof with the pad, the car's lower body and the road; all in metres.
+
+    ``tex_m_per_px`` is the finest texture resolution (1 mm keeps the bottom camera sharp
+    at 0.1 m). The road texture is tiled asphalt fixed to the ground (NED).
+    """
+
+    layout: PadLayout
+    roof_length_m: float = 1.8
+    roof_width_m: float = 1.4
+    roof_height_m: float = 1.5
+    body_length_m: float = 4.6
+    body_width_m: float = 1.85
+    body_drop_m: float = 0.45
+    tex_m_per_px: float = 0.001
+    road_m_per_px: float = 0.004
+    road_tile_px: int = 1024
+    lane_half_width_m: float = 1.8
+    seed: int = 0
+    roof_levels: list[NDArray[np.float32]] = field(init=False, repr=False)
+    road_levels: list[NDArray[np.float32]] = field(init=False, repr=False)
+    pad_albedo_black: float = 0.08
+    pad_albedo_white: float = 0.85
+
+    def __post_init__(self) -> None:
+        rng = np.random.default_rng(self.seed)
+        res = self.tex_m_per_px
+        rows, cols = round(self.roof_length_m / res), round(self.roof_width_m / res)
+        # Roof paint: mid grey with low-frequency mottling.
+        mottle = cv2.resize(
+            rng.normal(0.0, 1.0, (24, 24)).astype(np.float32),
+            (cols, rows),
+            interpolation=cv2.INTER_CUBIC,
+        )
+        roof = (0.35 + 0.03 * mottle).astype(np.float32)
+        pad = pad_raster(self.layout, res).astype(np.float32) / 255.0
+        pad = self.pad_albedo_black + (self.pad_albedo_white - self.pad_albedo_black) * pad
+        n = pad.shape[0]
+        r0 = round((self.roof_length_m / 2 - self.layout.size_m / 2) / res)
+        c0 = round((self.roof_width_m / 2 - self.layout.size_m / 2) / res)
+        if r0 < 0 or c0 < 0:
+            raise ValueError("the pad is larger than the roof")
+        roof[r0 : r0 + n, c0 : c0 + n] = pad
+        self.roof_levels = _mip_levels(roof, 12)
+        # Asphalt: grain at several scales, tileable (wrap-around blur).
+        t = self.road_tile_px
+        road = np.zeros((t, t), np.float32)
+        for scale, amp in ((1, 0.05), (4, 0.04), (32, 0.03), (128, 0.03)):
+            g = rng.normal(0.0, 1.0, (t // scale, t // scale)).astype(np.float32)
+            g = np.asarray(cv2.resize(g, (t, t), interpolation=cv2.INTER_LINEAR), np.float32)
+            road += amp * g
+        road = np.clip(0.22 + road, 0.02, 0.6).astype(np.float32)
+        self.road_levels = _mip_levels(road, 10)
+
+
+def _sample_mip(
+    levels: list[NDArray[np.float32]],
+    row: NDArray[np.float32],
+    col: NDArray[np.float32],
+    lod: NDArray[np.float32],
+    wrap: bool,
+    trilinear: bool = True,
+) -> NDArray[np.float32]:
+    """Sample at level-0 texel coordinates (row, col) with level of detail ``lod``:
+    trilinear (blend of the two nearest levels) or the nearest level only."""
+    n = row.size
+    out = np.zeros(n, np.float32)
+    if n == 0:
+        return out
+    lod = np.clip(lod, 0.0, len(levels) - 1.0)
+    if trilinear:
+        lo = np.floor(lod).astype(np.int32)
+        frac = (lod - lo).astype(np.float32)
+    else:
+        lo = np.rint(lod).astype(np.int32)
+        frac = np.zeros(n, np.float32)
+    border = cv2.BORDER_WRAP if wrap else cv2.BORDER_REPLICATE
+    order = np.argsort(lo, kind="stable")
+    bounds = np.searchsorted(lo[order], np.arange(len(levels) + 1))
+    for level in range(len(levels)):
+        sel = order[bounds[level] : bounds[level + 1]]
+        if sel.size == 0:
+            continue
+        v0 = _remap_level(levels[level], level, row[sel], col[sel], wrap, border)
+        if trilinear and level + 1 < len(levels):
+            f = frac[sel]
+            blend = np.nonzero(f > 1e-3)[0]
+            if blend.size:
+                b = sel[blend]
+                v1 = _remap_level(levels[level + 1], level + 1, row[b], col[b], wrap, border)
+                v0[blend] = (1.0 - f[blend]) * v0[blend] + f[blend] * v1
+        out[sel] = v0
+    return out
+
+
+def _remap_level(
+    tex: NDArray[np.float32],
+    level: int,
+    row: NDArray[np.float32],
+    col: NDArray[np.float32],
+    wrap: bool,
+    border: int,
+) -> NDArray[np.float32]:
+    """Bilinear lookup of level-0 coordinates in mip ``level`` (centre-aligned)."""
+    width = 512
+    s = np.float32(0.5**level)
+    r = (row + 0.5) * s - 0.5
+    c = (col + 0.5) * s - 0.5
+    if wrap:
+        r = np.mod(r, np.float32(tex.shape[0]))
+        c = np.mod(c, np.float32(tex.shape[1]))
+    m = r.size
+    pn = (-m) % width
+    mx = np.concatenate([c, np.zeros(pn, np.float32)]).astype(np.float32).reshape(-1, width)
+    my = np.concatenate([r, np.zeros(pn, np.float32)]).astype(np.float32).reshape(-1, width)
+    v = cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=border)
+    return np.asarray(v.reshape(-1)[:m], dtype=np.float32)
+
+
+def pixel_rays(model: CameraModel) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """Unit ray (H, W, 3) through every pixel centre and the angle one pixel spans [rad]."""
+    h, w = model.height, model.width
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    if model.model is LensModel.FISHEYE:
+        K, D = model.K, model.D
+        xd = (u - K[0, 2]) / K[0, 0]
+        yd = (v - K[1, 2]) / K[1, 1]
+        xd = xd - K[0, 1] / K[0, 0] * yd
+        theta_d = np.hypot(xd, yd)
+        theta = theta_d.copy()
+        for _ in range(20):  # Newton on theta (1 + k1 t^2 + k2 t^4 + k3 t^6 + k4 t^8) = theta_d
+            t2 = theta * theta
+            f = theta * (1 + t2 * (D[0] + t2 * (D[1] + t2 * (D[2] + t2 * D[3])))) - theta_d
+            df = 1 + t2 * (3 * D[0] + t2 * (5 * D[1] + t2 * (7 * D[2] + t2 * 9 * D[3])))
+            theta = theta - f / df
+        scale = np.where(theta_d > 1e-12, np.sin(theta) / np.maximum(theta_d, 1e-12), 1.0)
+        rays = np.stack([xd * scale, yd * scale, np.cos(theta)], axis=-1)
+    else:
+        xy = model.undistort_points(np.column_stack([u.ravel(), v.ravel()]))
+        rays = np.column_stack([xy, np.ones(len(xy))]).reshape(h, w, 3)
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    # Angle per pixel from neighbouring rays (geometric mean of both directions).
+    dx = np.zeros((h, w))
+    dy = np.zeros((h, w))
+    dx[:, :-1] = np.arccos(np.clip(np.sum(rays[:, 1:] * rays[:, :-1], axis=-1), -1, 1))
+    dx[:, -1] = dx[:, -2]
+    dy[:-1] = np.arccos(np.clip(np.sum(rays[1:] * rays[:-1], axis=-1), -1, 1))
+    dy[-1] = dy[-2]
+    return rays.astype(np.float32), np.sqrt(dx * dy).astype(np.float32)
+
+
+class CameraRenderer:
+    """Renders one calibrated camera's view of a :class:`Scene`."""
+
+    def __init__(self, model: CameraModel, scene: Scene) -> None:
+        self.model = model
+        self.scene = scene
+        rays, ang = pixel_rays(model)
+        flat = rays.reshape(-1, 3)
+        self._rx, self._ry, self._rz = (np.ascontiguousarray(flat[:, i]) for i in range(3))
+        self._ang = ang.reshape(-1)
+        # Noise is drawn as a random window of a larger seeded buffer (fast, deterministic).
+        self._noise = np.random.default_rng(scene.seed + 1).standard_normal(
+            (model.height * 2, model.width * 2), dtype=np.float32
+        )
+        h, w = model.height, model.width
+        cx, cy = model.K[0, 2], model.K[1, 2]
+        rr = np.hypot(
+            (np.arange(w)[None, :] - cx) / (w / 2), (np.arange(h)[:, None] - cy) / (h / 2)
+        )
+        self._vignette_r2 = (rr**2 / 2.0).astype(np.float32)
+
+    def render(
+        self,
+        camera: CameraPose,
+        pad: PadPose,
+        options: RenderOptions,
+        rng: np.random.Generator,
+    ) -> Image:
+        """A uint8 mono image of the scene from ``camera`` with ``pad`` where it is."""
+        sc = self.scene
+        m = self.model
+        R_np = np.asarray(pad.R_ned_from_pad, dtype=np.float64)
+        R_pc = (R_np.T @ np.asarray(camera.R_ned_from_cam, dtype=np.float64)).astype(np.float32)
+        o = (R_np.T @ (np.asarray(camera.p_ned_m) - np.asarray(pad.p_ned_m))).astype(np.float32)
+        # Rays in the pad frame, one component per array.
+        rx, ry, rz = self._rx, self._ry, self._rz
+        dx = R_pc[0, 0] * rx + R_pc[0, 1] * ry + R_pc[0, 2] * rz
+        dy = R_pc[1, 0] * rx + R_pc[1, 1] * ry + R_pc[1, 2] * rz
+        dz = R_pc[2, 0] * rx + R_pc[2, 1] * ry + R_pc[2, 2] * rz
+        n = dz.size
+        albedo = np.full(n, np.float32(options.sky_level / 255.0), np.float32)
+        light = np.ones(n, np.float32)
+        rem = np.nonzero(dz > 1e-6)[0]
+        # Roof (z = 0), then the car's lower body (z = body_drop), then the road.
+        for plane_z, kind in ((0.0, "roof"), (sc.body_drop_m, "body"), (sc.roof_height_m, "road")):
+            if rem.size == 0 or (kind == "road" and not options.with_road):
+                break
+            dzr = np.take(dz, rem)
+            t = (np.float32(plane_z) - o[2]) / dzr
+            x = o[0] + t * np.take(dx, rem)
+            y = o[1] + t * np.take(dy, rem)
+            if kind == "roof":
+                ok = (np.abs(x) < sc.roof_length_m / 2) & (np.abs(y) < sc.roof_width_m / 2)
+            elif kind == "body":
+                ok = (np.abs(x) < sc.body_length_m / 2) & (np.abs(y) < sc.body_width_m / 2)
+            else:
+                ok = np.ones(rem.size, bool)
+            ok &= t > 0
+            sub = np.nonzero(ok)[0]
+            idx = rem[sub]
+            rem = rem[~ok]
+            if idx.size == 0:
+                continue
+            ti, xi, yi = t[sub], x[sub], y[sub]
+            # Footprint of a pixel on the plane -> mip level (geometric mean of both axes).
+            foot = ti * np.take(self._ang, idx) / np.sqrt(np.maximum(dzr[sub], 1e-3))
+            if kind == "roof":
+                res = sc.tex_m_per_px
+                row = (sc.roof_length_m / 2 - xi) / res - 0.5
+                col = (yi + sc.roof_width_m / 2) / res - 0.5
+                lod = np.log2(np.maximum(foot / res, 1.0))
+                albedo[idx] = _sample_mip(sc.roof_levels, row, col, lod.astype(np.float32), False)
+                ca, sa = (
+                    math.cos(options.light_direction_rad),
+                    math.sin(options.light_direction_rad),
+                )
+                g = (ca * xi + sa * yi) / max(sc.layout.size_m, 1e-3)
+                light[idx] = 1.0 + options.light_gradient * np.clip(g, -1.0, 1.0)
+            elif kind == "body":
+                albedo[idx] = 0.12 + 0.02 * np.cos(xi * 3.0).astype(np.float32)
+                light[idx] = 0.9
+            else:
+                # Road fixed to the ground: NED coordinates of the hit point.
+                R32 = R_np.astype(np.float32)
+                p0 = np.asarray(pad.p_ned_m, dtype=np.float32)
+                north = R32[0, 0] * xi + R32[0, 1] * yi + R32[0, 2] * plane_z + p0[0]
+                east = R32[1, 0] * xi + R32[1, 1] * yi + R32[1, 2] * plane_z + p0[1]
+                res = sc.road_m_per_px
+                lod = np.log2(np.maximum(foot / res, 1.0)).astype(np.float32)
+                a = _sample_mip(sc.road_levels, north / res, east / res, lod, True, False)
+                # Dashed lane lines either side of the car's lane (3 m dash, 12 m period).
+                along = north * math.cos(pad.heading_rad) + east * math.sin(pad.heading_rad)
+                line = (np.abs(np.abs(yi) - sc.lane_half_width_m) < 0.075) & (
+                    np.mod(along, 12.0) < 3.0
+                )
+                a[line] = 0.75
+                albedo[idx] = a
+        level: NDArray[Any] = (albedo * light * 255.0 * options.gain + options.offset).reshape(
+            m.height, m.width
+        )
+        if options.vignetting > 0:
+            level *= 1.0 - options.vignetting * self._vignette_r2
+        if options.blur_sigma_px > 0:
+            level = cv2.GaussianBlur(level, (0, 0), options.blur_sigma_px)
+        mb = options.motion_blur_px
+        length = math.hypot(mb[0], mb[1])
+        if length >= 0.5:
+            k = int(math.ceil(length)) * 2 + 1
+            kernel = np.zeros((k, k), np.float32)
+            c = k // 2
+            steps = max(2, int(math.ceil(length * 2)))
+            for s in np.linspace(-0.5, 0.5, steps):
+                kernel[round(c + s * mb[1]), round(c + s * mb[0])] += 1.0
+            kernel /= kernel.sum()
+            level = cv2.filter2D(level, -1, kernel, borderType=cv2.BORDER_REPLICATE)
+        if options.read_noise > 0 or options.shot_noise > 0:
+            var = options.read_noise**2 + options.shot_noise**2 * np.maximum(level, 0.0)
+            r0 = int(rng.integers(0, m.height + 1))
+            c0 = int(rng.integers(0, m.width + 1))
+            flip = rng.integers(0, 2, 2)
+            noise = self._noise[r0 : r0 + m.height, c0 : c0 + m.width]
+            noise = noise[:: 1 - 2 * int(flip[0]), :: 1 - 2 * int(flip[1])]
+            level = level + np.sqrt(var) * noise
+        return np.clip(np.rint(level), 0, 255).astype(np.uint8)
+
+    def true_corners(self, camera: CameraPose, pad: PadPose) -> dict[int, FloatArray]:
+        """Each tag's four corners (OpenCV order) in pixels, for tags fully in front of the
+        camera and inside the image."""
+        out: dict[int, FloatArray] = {}
+        R_cn = np.asarray(camera.R_ned_from_cam).T
+        for tag in self.scene.layout.tags:
+            c_ned = pad.p_ned_m + tag_corners_pad(tag) @ np.asarray(pad.R_ned_from_pad).T
+            c_cam = (c_ned - camera.p_ned_m) @ R_cn.T
+            if np.any(c_cam[:, 2] < 0.02):
+                continue
+            if self.model.model is LensModel.FISHEYE:
+                # Keep within the calibrated field (theta < 88 deg).
+                theta = np.arctan2(np.hypot(c_cam[:, 0], c_cam[:, 1]), c_cam[:, 2])
+                if np.any(theta > math.radians(88.0)):
+                    continue
+            px = self.model.project(c_cam)
+            inside = (
+                (px[:, 0] >= 0)
+                & (px[:, 0] <= self.model.width - 1)
+                & (px[:, 1] >= 0)
+                & (px[:, 1] <= self.model.height - 1)
+            )
+            if np.all(inside):
+                out[tag.tag_id] = px
+        return out
+
+
+def pad_in_camera(camera: CameraPose, pad: PadPose) -> FloatArray:
+    """The pad's centre in the camera frame [m] (the truth a TagDetection estimates)."""
+    return np.asarray(camera.R_ned_from_cam).T @ (np.asarray(pad.p_ned_m) - camera.p_ned_m)
+
+
+def look_at_euler(p_from_ned_m: FloatArray, p_to_ned_m: FloatArray) -> tuple[float, float]:
+    """Gimbal (pitch, yaw) [rad] whose optical axis points from one point to another."""
+    los = np.asarray(p_to_ned_m, dtype=float) - np.asarray(p_from_ned_m, dtype=float)
+    yaw = math.atan2(float(los[1]), float(los[0]))
+    pitch = -math.atan2(float(los[2]), math.hypot(float(los[0]), float(los[1])))
+    return pitch, yaw
+
+
+def gimbal_view(
+    range_m: float,
+    elevation_rad: float,
+    azimuth_rad: float,
+    pad_heading_rad: float = 0.0,
+    aim_error_rad: tuple[float, float] = (0.0, 0.0),
+    roll_rad: float = 0.0,
+    pad_p_ned_m: FloatArray | None = None,
+) -> tuple[CameraPose, PadPose]:
+    """A gimbal camera ``range_m`` from the pad centre, ``elevation_rad`` above the
+    horizon, at ``azimuth_rad`` (NED bearing from the pad to the camera), aimed at the
+    pad with an (pitch, yaw) error."""
+    p_pad = np.array([0.0, 0.0, -1.5]) if pad_p_ned_m is None else np.asarray(pad_p_ned_m)
+    ce = math.cos(elevation_rad)
+    rel = np.array(
+        [ce * math.cos(azimuth_rad), ce * math.sin(azimuth_rad), -math.sin(elevation_rad)]
+    )
+    p_cam = p_pad + range_m * rel
+    pitch, yaw = look_at_euler(p_cam, p_pad)
+    R = R_ned_from_gimbal_cam(roll_rad, pitch + aim_error_rad[0], yaw + aim_error_rad[1])
+    return CameraPose(p_cam, R), PadPose(p_pad, R_ned_from_pad(pad_heading_rad), pad_heading_rad)
+
+
+def bottom_view(
+    height_m: float,
+    offset_ned_m: tuple[float, float] = (0.0, 0.0),
+    roll_rad: float = 0.0,
+    pitch_rad: float = 0.0,
+    yaw_rad: float = 0.0,
+    pad_heading_rad: float = 0.0,
+) -> tuple[CameraPose, PadPose]:
+    """The bottom camera ``height_m`` above the pad centre, shifted horizontally, with the
+    drone at the given attitude (the camera at the body's origin)."""
+    p_pad = np.array([0.0, 0.0, -1.5])
+    p_cam = p_pad + np.array([offset_ned_m[0], offset_ned_m[1], -height_m])
+    R = R_ned_from_bottom_cam(R_ned_from_body(roll_rad, pitch_rad, yaw_rad))
+    return CameraPose(p_cam, R), PadPose(p_pad, R_ned_from_pad(pad_heading_rad), pad_heading_rad)
+
+
+@dataclass(frozen=True, slots=True)
+class SequenceFrame:
+    """One frame of a scripted sequence with its ground truth."""
+
+    t_s: float
+    camera: CameraPose
+    pad: PadPose
+    options: RenderOptions
+
+
+def approach_descent_sequence(
+    n_frames: int,
+    seed: int,
+    range_start_m: float = 8.0,
+    range_end_m: float = 1.0,
+    rate_hz: float = 30.0,
+    car_speed_m_s: float = 13.9,
+    pointing_jitter_rad: float = 0.05,
+    base_options: RenderOptions | None = None,
+) -> Iterator[SequenceFrame]:
+    """The gimbal camera's view as a drone closes from ``range_start_m`` to ``range_end_m``
+    behind and above a car at ``car_speed_m_s``, descending; the gimbal points at the pad
+    with a slowly wandering error (a real gimbal never centres it exactly), the drone's
+    attitude sways, and lighting varies slowly."""
+    rng = np.random.default_rng(seed)
+    base = base_options or RenderOptions()
+    heading = float(rng.uniform(-math.pi, math.pi))
+    R_np = R_ned_from_pad(heading)
+    fwd = R_np[:, 0]
+    right = R_np[:, 1]
+    err = np.zeros(2)
+    side = float(rng.uniform(-0.3, 0.3))
+    for i in range(n_frames):
+        t = i / rate_hz
+        s = i / max(n_frames - 1, 1)
+        rng_m = range_start_m * (range_end_m / range_start_m) ** s
+        elev = math.radians(25.0 + 45.0 * s)  # from shallow to steep as the drone descends
+        p_pad = fwd * car_speed_m_s * t + np.array([0.0, 0.0, -1.5])
+        rel = -fwd * math.cos(elev) * math.cos(side) + right * math.cos(elev) * math.sin(side)
+        rel = rel + np.array([0.0, 0.0, -math.sin(elev)])
+        p_cam = p_pad + rng_m * rel / np.linalg.norm(rel)
+        pitch, yaw = look_at_euler(p_cam, p_pad)
+        err = 0.92 * err + rng.normal(0.0, pointing_jitter_rad * 0.4, 2)
+        roll = float(rng.normal(0.0, 0.02))
+        R_cam = R_ned_from_gimbal_cam(roll, pitch + float(err[0]), yaw + float(err[1]))
+        opts = replace(
+            base,
+            gain=base.gain * (0.85 + 0.3 * (0.5 + 0.5 * math.sin(2 * math.pi * t / 2.7))),
+            light_direction_rad=float(rng.uniform(0, 2 * math.pi)) if i == 0 else 0.7,
+        )
+        yield SequenceFrame(t, CameraPose(p_cam, R_cam), PadPose(p_pad, R_np, heading), opts)
+
+
+def load_models(settings: CameraSettings) -> tuple[CameraModel, CameraModel]:
+    """The (gimbal, bottom) calibrations named in ``settings``."""
+    return (
+        load_calibration(calibration_path(settings.gimbal.calibration_file)),
+        load_calibration(calibration_path(settings.bottom.calibration_file)),
+    )
+
+
+def camera_poses(
+    p_body_ned_m: FloatArray,
+    R_ned_from_body_: FloatArray,
+    gimbal_euler_rad: tuple[float, float, float],
+    settings: CameraSettings,
+) -> tuple[CameraPose, CameraPose]:
+    """True (gimbal, bottom) camera poses from the drone's pose and the gimbal's attitude."""
+    R_nb = np.asarray(R_ned_from_body_, dtype=float)
+    p_g = p_body_ned_m + R_nb @ np.asarray(settings.gimbal.lever_arm_body_m)
+    p_b = p_body_ned_m + R_nb @ np.asarray(settings.bottom.lever_arm_body_m)
+    return (
+        CameraPose(p_g, R_ned_from_gimbal_cam(*gimbal_euler_rad)),
+        CameraPose(p_b, R_ned_from_bottom_cam(R_nb)),
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class WorldTruth:
+    """What the cameras see at one instant: the drone, its gimbal and the pad."""
+
+    t_s: float
+    p_body_ned_m: FloatArray
+    R_ned_from_body: FloatArray
+    gimbal_euler_rad: tuple[float, float, float]
+    pad: PadPose
+
+
+class RenderedCameraSource:
+    """A :class:`app.camera.capture.FrameSource` that renders the simulated world.
+
+    ``truth`` returns the world at a given time; frames come at ``rate_hz`` on ``clock``
+    (the simulator's clock in lockstep, the vehicle's monotonic clock in real time), each
+    stamped with its exposure time. ``read`` waits for the next frame time on an event,
+    which ``close`` sets.
+    """
+
+    def __init__(
+        self,
+        camera: CameraId,
+        renderer: CameraRenderer,
+        settings: CameraSettings,
+        truth: Callable[[float], WorldTruth],
+        clock: Callable[[], float],
+        options: RenderOptions | None = None,
+        seed: int = 0,
+        realtime: bool = True,
+    ) -> None:
+        self.camera = camera
+        self.renderer = renderer
+        self.settings = settings
+        self.src = settings.gimbal if camera is CameraId.GIMBAL else settings.bottom
+        self.truth = truth
+        self.clock = clock
+        self.options = options or RenderOptions()
+        self.rng = np.random.default_rng(seed)
+        self.realtime = realtime
+        self._next_t: float | None = None
+        self._seq = 0
+        self._closed = threading.Event()
+
+    def open(self) -> None:
+        self._closed.clear()
+        self._next_t = None
+
+    def read(self) -> Frame | None:
+        if self._closed.is_set():
+            return None
+        period = 1.0 / self.src.rate_hz
+        now = self.clock()
+        if self._next_t is None:
+            self._next_t = now
+        if self.realtime and self._next_t > now and self._closed.wait(self._next_t - now):
+            return None
+        t_exp = self._next_t
+        self._next_t = max(t_exp + period, self.clock() - period)
+        w = self.truth(t_exp)
+        gimbal, bottom = camera_poses(
+            w.p_body_ned_m, w.R_ned_from_body, w.gimbal_euler_rad, self.settings
+        )
+        pose = gimbal if self.camera is CameraId.GIMBAL else bottom
+        img = self.renderer.render(pose, w.pad, self.options, self.rng)
+        self._seq += 1
+        return Frame(img, t_exp, self._seq, t_exp + self.src.exposure_latency_s)
+
+    def close(self) -> None:
+        self._closed.set()
+
+
+class CameraSimulator:
+    """Rendered cameras with the real detection pipeline, for a simulation loop.
+
+    :meth:`observe` renders the gimbal and/or bottom camera from the true drone pose,
+    gimbal attitude and pad pose, runs :class:`CameraPipeline` on each image and returns
+    the :class:`TagDetection` measurements it produced (the cameras' orientations are
+    the true ones, as a perfect gimbal IMU and INS attitude would report them).
+    """
+
+    def __init__(
+        self,
+        settings: CameraSettings,
+        options: RenderOptions | None = None,
+        seed: int = 0,
+        backend_factory: Callable[[], TagBackend] | None = None,
+    ) -> None:
+        self.settings = settings
+        self.scene = Scene(settings.pad, seed=seed)
+        gm, bm = load_models(settings)
+        self.renderers = {
+            CameraId.GIMBAL: CameraRenderer(gm, self.scene),
+            CameraId.BOTTOM: CameraRenderer(bm, self.scene),
+        }
+        self.pipelines = {
+            cam: CameraPipeline(
+                cam,
+                r.model,
+                settings,
+                backend=backend_factory() if backend_factory is not None else None,
+            )
+            for cam, r in self.renderers.items()
+        }
+        self.options = options or RenderOptions()
+        self.rng = np.random.default_rng(seed)
+        self.last_images: dict[CameraId, Image] = {}
+
+    def observe(
+        self,
+        truth: WorldTruth,
+        cameras: tuple[CameraId, ...] = (CameraId.GIMBAL, CameraId.BOTTOM),
+        predictions: dict[CameraId, PixelPrediction] | None = None,
+    ) -> list[TagDetection]:
+        """Render the requested cameras at ``truth`` and detect; one measurement per
+        camera that saw the pad."""
+        poses = dict(
+            zip(
+                (CameraId.GIMBAL, CameraId.BOTTOM),
+                camera_poses(
+                    truth.p_body_ned_m,
+                    truth.R_ned_from_body,
+                    truth.gimbal_euler_rad,
+                    self.settings,
+                ),
+                strict=True,
+            )
+        )
+        out: list[TagDetection] = []
+        for cam in cameras:
+            pose = poses[cam]
+            img = self.renderers[cam].render(pose, truth.pad, self.options, self.rng)
+            self.last_images[cam] = img
+            res = self.pipelines[cam].process(
+                Frame(img, truth.t_s),
+                pose.R_ned_from_cam,
+                None if predictions is None else predictions.get(cam),
+                truth.R_ned_from_body,
+            )
+            if res.detection is not None:
+                out.append(res.detection)
+        return out
+
+
+@dataclass(frozen=True, slots=True)
+class _MethodResult:
+    ms_per_frame: float
+    detection_rate: float
+    corner_err_mean_px: float
+    corner_err_p95_px: float
+    corners: list[FloatArray | None]
+
+
+def _score(
+    corners: list[FloatArray | None], truth: list[FloatArray | None], ms: float
+) -> _MethodResult:
+    seen = [t is not None for t in truth]
+    hits = [c is not None and t is not None for c, t in zip(corners, truth, strict=True)]
+    errs = [
+        float(np.mean(np.linalg.norm(c - t, axis=1)))
+        for c, t in zip(corners, truth, strict=True)
+        if c is not None and t is not None
+    ]
+    return _MethodResult(
+        ms,
+        sum(hits) / max(sum(seen), 1),
+        float(np.mean(errs)) if errs else float("nan"),
+        float(np.percentile(errs, 95)) if errs else float("nan"),
+        corners,
+    )
+
+
+def run_detector_bench(
+    settings: CameraSettings,
+    n_frames: int = 150,
+    seed: int = 3,
+    prediction_sigma_m: float = 0.25,
+) -> dict[str, Any]:
+    """Our tracking pipeline against pupil-apriltags full frame at decimate 1 (and
+    OpenCV's ArucoDetector) on one rendered approach-and-descent sequence of the gimbal
+    camera (8 m to 1 m), in this process, on the same images.
+
+    "ours" gets a filter-like prediction of the pad's position: the truth plus a random
+    walk error of ``prediction_sigma_m`` per axis (as the estimator's covariance would
+    say); "ours_no_prediction" tracks from its own detections only. Scores use the large
+    tag (id of the pad's first tag); corners are compared with the true projections.
+    """
+    import time
+
+    import pupil_apriltags
+
+    from app.camera.detector import (
+        _PUPIL_TO_OPENCV_ORDER,
+        OpenCvArucoBackend,
+        PupilAprilTagBackend,
+        TrackingDetector,
+        destroy_pupil_detector,
+    )
+    from app.camera.pipeline import prediction_from_los
+
+    gm, _ = load_models(settings)
+    scene = Scene(settings.pad, seed=seed)
+    renderer = CameraRenderer(gm, scene)
+    rng = np.random.default_rng(seed)
+    frames = list(approach_descent_sequence(n_frames, seed))
+    images = [renderer.render(f.camera, f.pad, f.options, rng) for f in frames]
+    main_id = settings.pad.tags[0].tag_id
+    truth = [renderer.true_corners(f.camera, f.pad).get(main_id) for f in frames]
+    ids = frozenset(t.tag_id for t in settings.pad.tags)
+    # Filter-like predictions (independent of the images).
+    err = np.zeros(3)
+    preds = []
+    for f in frames:
+        err = 0.9 * err + rng.normal(0.0, prediction_sigma_m * math.sqrt(1 - 0.81), 3)
+        rel = np.asarray(f.pad.p_ned_m) - f.camera.p_ned_m + err
+        preds.append(
+            prediction_from_los(
+                gm, f.camera.R_ned_from_cam, rel, settings, f.pad.heading_rad, prediction_sigma_m
+            )
+        )
+
+    def pick(tags: list[RawTag]) -> FloatArray | None:
+        for t in tags:
+            if t.tag_id == main_id:
+                return np.asarray(t.corners_px)
+        return None
+
+    # Timed frame by frame, every method back to back on the same image, so that load
+    # from other processes falls on all of them alike.
+    anchor = pupil_apriltags.Detector(families="tag36h11", nthreads=1, quad_decimate=1.0)
+    trackers = {
+        name: TrackingDetector(PupilAprilTagBackend(settings.detector), settings.detector, ids)
+        for name in ("ours", "ours_no_prediction")
+    }
+    aruco = OpenCvArucoBackend(settings.detector)
+    names = ("pupil_d1", "ours", "ours_no_prediction", "aruco")
+    spent = dict.fromkeys(names, 0.0)
+    found: dict[str, list[FloatArray | None]] = {n: [] for n in names}
+    for f, img, p in zip(frames, images, preds, strict=True):
+        t0 = time.perf_counter()
+        dets = anchor.detect(img)
+        spent["pupil_d1"] += time.perf_counter() - t0
+        c = None
+        for d in dets:
+            if d.tag_id == main_id:
+                c = np.asarray(d.corners)[_PUPIL_TO_OPENCV_ORDER] - 0.5
+        found["pupil_d1"].append(c)
+        for name, use_pred in (("ours", True), ("ours_no_prediction", False)):
+            t0 = time.perf_counter()
+            tags, _ = trackers[name].detect(img, f.t_s, p if use_pred else None)
+            spent[name] += time.perf_counter() - t0
+            found[name].append(pick(tags))
+        t0 = time.perf_counter()
+        tags = aruco.detect(img, 1.0)
+        spent["aruco"] += time.perf_counter() - t0
+        found["aruco"].append(pick(tags))
+    destroy_pupil_detector(anchor)
+    results = {n: _score(found[n], truth, spent[n] * 1000 / n_frames) for n in names}
+    # Agreement of ours with the anchor where both detect.
+    ours, anc = results["ours"].corners, results["pupil_d1"].corners
+    # Agreement where the tag is wholly in the image (a clipped tag has no true corners).
+    diffs = [
+        float(np.max(np.linalg.norm(a - b, axis=1)))
+        for a, b, t in zip(ours, anc, truth, strict=True)
+        if a is not None and b is not None and t is not None
+    ]
+    both = len(diffs)
+    only_anchor = sum(
+        1
+        for a, b, t in zip(ours, anc, truth, strict=True)
+        if a is None and b is not None and t is not None
+    )
+    agree_max = max(diffs) if diffs else float("nan")
+    agree = bool(diffs) and agree_max < 0.5 and only_anchor <= max(1, both // 50)
+    report: dict[str, Any] = {
+        "bench": "detector",
+        "frames": n_frames,
+        "range_m": [8.0, 1.0],
+        "image": f"{gm.width}x{gm.height}",
+        "anchor": "pupil-apriltags full frame, quad_decimate 1, 1 thread",
+    }
+    for name, r in results.items():
+        report[f"{name}_ms_per_frame"] = round(r.ms_per_frame, 3)
+        report[f"{name}_detection_rate"] = round(r.detection_rate, 4)
+        report[f"{name}_corner_err_mean_px"] = round(r.corner_err_mean_px, 4)
+        report[f"{name}_corner_err_p95_px"] = round(r.corner_err_p95_px, 4)
+    report["ratio"] = round(results["pupil_d1"].ms_per_frame / results["ours"].ms_per_frame, 2)
+    report["ratio_no_prediction"] = round(
+        results["pupil_d1"].ms_per_frame / results["ours_no_prediction"].ms_per_frame, 2
+    )
+    report["agree_max_corner_diff_px"] = round(agree_max, 4)
+    report["frames_both"] = both
+    report["frames_anchor_only"] = only_anchor
+    report["agree"] = agree
+    return report
