@@ -1,0 +1,136 @@
+"""Load on loopback: two simulated phones (WebSocket over TLS, and UDP), each streaming
+100 Hz IMU + 1 Hz GPS for 60 s from its own process, while a 50 Hz "flight loop" task
+in the endpoint's event loop consumes the queue.
+
+Asserted: loss under 1 % per phone (counts), the flight loop keeps 50 Hz (counts). The
+handler's p99 time and the loop's lateness are measured on a shared machine and printed
+as one JSON line; the p99 is asserted only generously (the target is 5 ms).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.logs import configure_logging
+from app.phone_link.config import PhoneLinkSettings
+from app.phone_link.core import PhoneMeasurement
+from app.phone_link.server import PhoneLinkServer
+
+DURATION_S = 60.0
+IMU_HZ = 100.0
+FLIGHT_LOOP_HZ = 50.0
+REPO = Path(__file__).resolve().parent.parent
+
+
+async def _sender(token: str, target: list[str], agent: str) -> dict[str, object]:
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable,
+        "-m",
+        "sim.phone",
+        f"--token={token}",
+        *target,
+        "--duration",
+        str(DURATION_S),
+        "--imu-hz",
+        str(IMU_HZ),
+        "--gps-hz",
+        "1",
+        "--agent",
+        agent,
+        cwd=REPO,
+        stdout=asyncio.subprocess.PIPE,
+    )
+    out, _ = await asyncio.wait_for(proc.communicate(), timeout=DURATION_S + 60.0)
+    assert proc.returncode == 0
+    summary: dict[str, object] = json.loads(out.decode().strip().splitlines()[-1])
+    return summary
+
+
+@pytest.mark.slow
+async def test_100hz_imu_and_1hz_gps_for_60s_keep_the_flight_loop_on_time(tmp_path) -> None:
+    configure_logging("info", json_logs=True)
+    settings = PhoneLinkSettings(
+        host="127.0.0.1",
+        https_port=0,
+        udp_port=0,
+        public_host="127.0.0.1",
+        tls_dir=str(tmp_path / "tls"),
+    )
+    queue: asyncio.Queue[PhoneMeasurement] = asyncio.Queue(settings.queue_size)
+    async with PhoneLinkServer(settings, queue=queue) as server:
+        core = server.core
+        ticks: list[float] = []
+        consumed = [0]
+        stop = asyncio.Event()
+
+        async def flight_loop() -> None:
+            """What the estimator task does: wake at 50 Hz, take what arrived."""
+            period = 1.0 / FLIGHT_LOOP_HZ
+            next_t = time.monotonic()
+            while not stop.is_set():
+                ticks.append(time.monotonic() - next_t)  # lateness of this tick
+                while not queue.empty():
+                    queue.get_nowait()
+                    consumed[0] += 1
+                next_t += period
+                await asyncio.sleep(max(0.0, next_t - time.monotonic()))
+
+        loop_task = asyncio.create_task(flight_loop())
+        t0 = time.monotonic()
+        ws_url = f"wss://127.0.0.1:{server.https_port}/ws"
+        summaries = await asyncio.gather(
+            _sender(core.token, ["--ws", ws_url], "load/ws"),
+            _sender(core.token, ["--udp", f"127.0.0.1:{server.udp_port}"], "load/udp"),
+        )
+        await asyncio.sleep(0.2)
+        stop.set()
+        await loop_task
+        elapsed = time.monotonic() - t0
+
+    by_agent = {s.agent: s for s in core.sessions.values()}
+    report: dict[str, object] = {"duration_s": round(elapsed, 2)}
+    for name, summary in zip(("ws", "udp"), summaries, strict=True):
+        session = by_agent[f"load/{name}"]
+        sent_imu, sent_gps = int(summary["sent_imu"]), int(summary["sent_gps"])  # type: ignore[call-overload]
+        got_imu = session.accepted_by_type["imu"]
+        got_gps = session.accepted_by_type["gps"]
+        loss = 1.0 - (got_imu + got_gps) / (sent_imu + sent_gps)
+        report[name] = {
+            "sent_imu": sent_imu,
+            "sent_gps": sent_gps,
+            "loss": round(loss, 5),
+            "imu_rate_hz": round(sent_imu / DURATION_S, 2),
+            "rejected": session.rejected,
+        }
+        assert sent_imu >= 0.95 * IMU_HZ * DURATION_S, summary  # the sender kept its rate
+        assert sent_gps >= 0.95 * DURATION_S - 2, summary
+        assert loss < 0.01, report
+    lateness = np.array(ticks)
+    loop_rate = len(ticks) / elapsed
+    p99_ms = core.stats.handler_percentile_s(99.0) * 1e3
+    report.update(
+        {
+            "handler_frames": len(core.stats.handler_s),
+            "handler_p50_ms": round(core.stats.handler_percentile_s(50.0) * 1e3, 4),
+            "handler_p99_ms": round(p99_ms, 4),
+            "handler_p99_under_5ms": p99_ms < 5.0,
+            "flight_loop_hz": round(loop_rate, 2),
+            "flight_loop_late_p99_ms": round(float(np.percentile(lateness, 99)) * 1e3, 3),
+            "flight_loop_late_max_ms": round(float(lateness.max()) * 1e3, 3),
+            "consumed": consumed[0],
+            "dropped_queue_full": core.stats.dropped_queue_full,
+        }
+    )
+    print(json.dumps(report))
+    assert core.stats.rejected_total == 0, core.stats.rejected
+    assert core.stats.dropped_queue_full == 0
+    assert consumed[0] == core.stats.delivered
+    assert loop_rate >= 0.98 * FLIGHT_LOOP_HZ, report
+    assert p99_ms < 25.0, report  # generous on a shared machine; the target is 5 ms
