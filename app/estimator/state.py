@@ -19,7 +19,10 @@ A_M = slice(6, 9)
 P_A = slice(9, 12)
 V_A = slice(12, 15)
 A_A = slice(15, 18)
+B_GPS = slice(18, 21)
+"""Bias of the phone's GPS relative to the drone's NED frame (not in the paper)."""
 N_PAPER_STATES = 18
+N_STATES_WITH_BIAS = 21
 
 
 @dataclass(frozen=True, slots=True)
@@ -56,6 +59,13 @@ class Estimate:
     @property
     def a_a_ned_m_s2(self) -> FloatArray:
         return self.x[A_A]
+
+    @property
+    def gps_bias_ned_m(self) -> FloatArray:
+        """Phone GPS bias b (phone fix = p_a + b); zeros in the paper's 18-state model."""
+        if self.x.shape[0] < N_STATES_WITH_BIAS:
+            return np.zeros(3)
+        return self.x[B_GPS]
 
     @property
     def p_rel_ned_m(self) -> FloatArray:

@@ -1,0 +1,29 @@
+"""Phone IMU: the pad's acceleration in NED (paper §3.2): z = a_a, H = [0 I3], sigma 0.6."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from app.estimator.config import EstimatorSettings
+from app.estimator.models import ModelOutput, model_output
+from app.estimator.observation import MeasurementKind, Observation, Row
+from app.estimator.process import BLK_A_A
+from app.frames import FloatArray
+from app.measurements import PhoneImuSample
+
+H_A_A = ((BLK_A_A, 1.0),)
+
+
+def phone_imu_observation(m: PhoneImuSample, settings: EstimatorSettings) -> Observation:
+    """One row a_a with variance phone_imu_sigma^2 per axis."""
+    var = np.full(3, settings.phone_imu_sigma_m_s2**2)
+    return Observation(
+        MeasurementKind.PHONE_IMU, m.t_s, (Row(H_A_A, np.asarray(m.a_ned_m_s2, float), var),)
+    )
+
+
+def phone_imu_model(
+    x: FloatArray, P: FloatArray, m: PhoneImuSample, settings: EstimatorSettings
+) -> ModelOutput:
+    """Innovation, S, H, R of a phone IMU sample against x (n,), P (n, n)."""
+    return model_output(phone_imu_observation(m, settings), x, P)

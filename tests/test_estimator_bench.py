@@ -1,0 +1,40 @@
+"""The estimator benchmark's record (the rate itself is measured, never asserted)."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import pytest
+from typer.testing import CliRunner
+
+from app.cli import cli
+
+
+def test_bench_record_agrees_with_filterpy() -> None:
+    pytest.importorskip("filterpy")
+    from sim.bench_estimator import run_bench
+
+    r = run_bench(steps=400, repeats=1)
+    assert r["bench"] == "estimator" and r["anchor"] == "filterpy"
+    assert r["agree"] is True and r["max_rel_diff"] <= 1e-6
+    for key in ("ours_steps_per_s", "anchor_steps_per_s", "ratio", "ours_api_steps_per_s"):
+        assert r[key] > 0
+
+
+def test_cli_prints_one_json_line() -> None:
+    pytest.importorskip("filterpy")
+    res = CliRunner().invoke(
+        cli, ["bench", "estimator", "--json", "--steps", "300", "--repeats", "1"]
+    )
+    assert res.exit_code == 0, res.output
+    line = [ln for ln in res.stdout.splitlines() if ln.startswith("{")]
+    assert len(line) == 1 and json.loads(line[0])["agree"] is True
+
+
+def test_cli_says_so_when_filterpy_is_missing(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "filterpy", None)
+    monkeypatch.setitem(sys.modules, "filterpy.kalman", None)
+    res = CliRunner().invoke(cli, ["bench", "estimator", "--json", "--steps", "300"])
+    assert res.exit_code == 1
+    assert "filterpy is not importable" in res.output

@@ -1,0 +1,72 @@
+"""GNSS bias between phone and drone, and the ellipsoid/AMSL altitude offset.
+
+The same seeded drive is run twice: with an unbiased phone GPS and with a phone that is
+3 m north and 30 m high (its altitude above the ellipsoid against PX4's AMSL). The Kalman
+filter is linear, so the difference of the two relative estimates is the filter's
+response to the offsets alone: the "pull". The tag is seen from about 20 s and lost in
+30 .. 36 s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from app.estimator.config import EstimatorSettings
+from app.estimator.observation import MeasurementKind
+from app.estimator.state import P_A, P_M
+from app.estimator.status import Reason
+from sim.synthetic import DriveConfig, DriveRun, make_drive, run_drive
+
+CFG = DriveConfig(duration_s=36.0, gps_bias_ned_m=(0.0, 0.0, 0.0), camera_off_s=(30.0, 36.0))
+BIASED = dataclasses.replace(CFG, gps_bias_ned_m=(3.0, 0.0, 0.0), gps_alt_datum_offset_m=30.0)
+OURS = EstimatorSettings()
+PAPER_NO_GATE = EstimatorSettings(gps_bias_states=False, gate_gps_sigma=1e3)
+PAPER_GATED = EstimatorSettings(gps_bias_states=False)
+
+
+def _runs(s: EstimatorSettings, seed: int) -> tuple[np.ndarray, np.ndarray, DriveRun]:
+    """(time (K,), pull (K,), the biased run)."""
+    a = run_drive(make_drive(CFG, s, seed), s)
+    b = run_drive(make_drive(BIASED, s, seed), s)
+    assert np.array_equal(a.index, b.index)
+    rel_a = a.x[:, P_A] - a.x[:, P_M]
+    rel_b = b.x[:, P_A] - b.x[:, P_M]
+    return a.index * 0.01, np.linalg.norm(rel_b - rel_a, axis=1), b
+
+
+def _first_seen(seed: int) -> float:
+    d = make_drive(CFG, OURS, seed)
+    return float(d.t_s[np.argmax(d.tag_seen > 0)])
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_offsets_do_not_pull_the_relative_estimate_once_the_tag_is_seen(seed: int) -> None:
+    t, pull, run = _runs(OURS, seed)
+    t_seen = _first_seen(seed)
+    assert 15.0 < t_seen < 25.0
+    seen = (t >= t_seen + 2.0) & (t < 30.0)
+    lost = t >= 30.0
+    assert pull[seen].max() < 0.05
+    assert pull[lost].max() < 0.3  # 6 s on GPS alone, on the learnt bias
+    # every fix is fused, and the camera made the bias observable
+    c = run.estimator.counters
+    assert c.rejected_total(MeasurementKind.PHONE_GPS) == 0
+    e = run.estimator.estimate()
+    sigma = np.sqrt(np.diag(e.P)[18:21])
+    assert np.all(np.abs(e.gps_bias_ned_m - [3.0, 0.0, -30.0]) <= 3.0 * sigma)  # NED: up is -D
+    assert np.all(sigma < [1.0, 1.0, 2.0])
+
+
+def test_the_paper_filter_is_pulled_or_refuses_the_gps() -> None:
+    """Without the bias states the offsets pull the relative estimate by metres as soon as
+    the tag is lost (the paper's filter has no gate); with our gates they are refused once
+    the tag is seen, which the mission's inconsistency failsafe would count against it."""
+    t, pull, _ = _runs(PAPER_NO_GATE, 1)
+    assert pull[t >= 30.0].max() > 1.0
+    t, pull, run = _runs(PAPER_GATED, 1)
+    assert pull[t >= 30.0].max() > 1.0
+    refused = run.estimator.counters.rejected[(MeasurementKind.PHONE_GPS, Reason.INNOVATION_GATE)]
+    assert refused >= 5
