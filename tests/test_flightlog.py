@@ -94,3 +94,18 @@ def test_disk_guard_stops_logging_without_raising(tmp_path: Path) -> None:
     assert w.stats.stopped_reason is not None
     assert "min_free_mb" in problems[0]
     assert not (tmp_path / "full.mcap").exists()
+
+
+def test_bad_times_never_stop_the_log(tmp_path: Path) -> None:
+    """NaN, inf, negative and huge times are kept in the body and do not kill the writer."""
+    w = FlightLogWriter(tmp_path, FlightLogSettings(), "times")
+    bad = [float("nan"), float("inf"), -float("inf"), -5.0, 1e30]
+    for t in bad:
+        w.write("odd", t, {"ok": True})
+    w.write("tick", 1.0, {"i": 1})
+    w.close()
+    assert w.stats.stopped_reason is None
+    recs = list(read_flight_log(w.path, truncated_ok=False))
+    assert len(recs) == len(bad) + 1
+    assert recs[-1].payload == {"i": 1}
+    assert recs[3].t_s == -5.0 and recs[4].t_s == 1e30

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,8 +52,9 @@ def read_flight_log(path: Path, truncated_ok: bool = True) -> Iterator[LogRecord
                         channels[record.id] = record.topic
                     elif isinstance(record, Message):
                         body = json.loads(record.data)
-                        t_s = float(body.pop("t_s"))
-                        t_arr = float(body.pop("t_arrival_s"))
+                        t_raw, t_arr_raw = body.pop("t_s"), body.pop("t_arrival_s")
+                        t_s = math.nan if t_raw is None else float(t_raw)
+                        t_arr = math.nan if t_arr_raw is None else float(t_arr_raw)
                         yield LogRecord(channels[record.channel_id], t_s, t_arr, body)
             except (McapError, EOFError, ValueError, struct_error) as exc:
                 if not truncated_ok:

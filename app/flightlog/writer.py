@@ -48,6 +48,20 @@ def _to_jsonable(value: Any) -> Any:
     return value
 
 
+MAX_MCAP_TIME_S = 1.8e10
+"""MCAP times are unsigned 64-bit nanoseconds: about 1.8e10 s at most."""
+
+
+def _mcap_time_ns(t_s: float) -> int:
+    """MCAP timeline position of ``t_s``; NaN, inf or out-of-range times clamp to the range.
+
+    The message body keeps ``t_s`` itself (null when not finite; the reader gives NaN).
+    """
+    if not math.isfinite(t_s):
+        return 0 if math.isnan(t_s) or t_s < 0 else int(MAX_MCAP_TIME_S * 1e9)
+    return int(min(max(t_s, 0.0), MAX_MCAP_TIME_S) * 1e9)
+
+
 def _schema_for(topic: str, sample: Mapping[str, Any]) -> dict[str, Any]:
     """A JSON schema describing the top-level fields of a topic's first message."""
     props: dict[str, Any] = {}
@@ -194,12 +208,13 @@ class FlightLogWriter:
             )
             self._channels[rec.topic] = channel
         data = json.dumps(
-            {"t_s": rec.t_s, "t_arrival_s": rec.t_arrival_s, **payload}, separators=(",", ":")
+            {"t_s": _to_jsonable(rec.t_s), "t_arrival_s": _to_jsonable(rec.t_arrival_s), **payload},
+            separators=(",", ":"),
         ).encode()
         self._writer.add_message(
             channel_id=channel,
-            log_time=max(0, int(rec.t_s * 1e9)),
-            publish_time=max(0, int(rec.t_arrival_s * 1e9)),
+            log_time=_mcap_time_ns(rec.t_s),
+            publish_time=_mcap_time_ns(rec.t_arrival_s),
             data=data,
         )
         self.stats.written += 1
