@@ -135,6 +135,8 @@ class CarState:
     v_ned_m_s: FloatArray
     a_ned_m_s2: FloatArray
     heading_rad: float
+    grade: float = 0.0
+    """Slope of the road under the car, dh/ds [-]."""
 
 
 class Car:
@@ -164,15 +166,14 @@ class Car:
         err = p.target_speed_m_s - self.speed_m_s
         # Jerk-limited approach: start easing off early enough to meet the target speed.
         ease = math.sqrt(2.0 * p.jerk_m_s3 * abs(err))
-        return float(
-            np.clip(math.copysign(min(p.accel_m_s2, ease), err), -p.decel_m_s2, p.accel_m_s2)
-        )
+        a = math.copysign(min(p.accel_m_s2, ease), err)
+        return min(p.accel_m_s2, max(-p.decel_m_s2, a))
 
     def step(self, dt_s: float) -> CarState:
         """Advance by ``dt_s`` and return the new state."""
         a_target = self._target_accel()
         max_da = self.profile.jerk_m_s3 * dt_s
-        self.accel_m_s2 += float(np.clip(a_target - self.accel_m_s2, -max_da, max_da))
+        self.accel_m_s2 += min(max_da, max(-max_da, a_target - self.accel_m_s2))
         v_new = self.speed_m_s + self.accel_m_s2 * dt_s
         if v_new < 0.0:
             v_new, self.accel_m_s2 = 0.0, 0.0
@@ -188,6 +189,7 @@ class Car:
         sd, sdd = self.speed_m_s, self.accel_m_s2
         c, s = math.cos(psi), math.sin(psi)
         p = np.array([n, e, -(h + self.roof_height_m)])
-        v = sd * np.array([c, s, -dh])
-        a = sdd * np.array([c, s, -dh]) + sd * sd * np.array([-s * k, c * k, -ddh])
-        return CarState(self.t_s, self.s_m, sd, p, v, a, psi)
+        v = np.array([sd * c, sd * s, -sd * dh])
+        sd2 = sd * sd
+        a = np.array([sdd * c - sd2 * s * k, sdd * s + sd2 * c * k, -sdd * dh - sd2 * ddh])
+        return CarState(self.t_s, self.s_m, sd, p, v, a, psi, dh)

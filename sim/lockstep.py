@@ -1,0 +1,521 @@
+"""One trial: the world, the estimator, guidance and the mission in lockstep.
+
+The same core code that flies (``app.estimator``, ``app.guidance``, ``app.mission``) is
+driven here faster than real time on the world's clock. Per physics step the world moves
+and its sensors sample; at the estimator's rate the filter predicts to now and fuses what
+has arrived; at the control rate the mission steps, guidance makes a setpoint and the
+gimbal points at the estimated pad. PX4's own modes (take-off, hold) are played by
+:class:`StandInAutopilot`, a small position controller on the INS, as PX4's AUTO.TAKEOFF
+and AUTO.LOITER would fly them. Deterministic: the same seed gives the same trial.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import numpy as np
+
+from app.config import Settings
+from app.estimator.state import Estimate
+from app.frames import FloatArray, euler_from_R_ned_from_body
+from app.guidance.attitude import attitude_from_accel, thrust_from_accel
+from app.guidance.controller import GuidanceController, GuidanceMode, GuidanceOutput
+from app.measurements import (
+    InsMeasurement,
+    Measurement,
+    TagDetection,
+)
+from app.mission import Action, MissionInputs, MissionMachine, MissionState
+from app.tasks.failsafe import ConsistencyMonitor
+from sim.pad import Outcome, Verdict, judge_contact, judge_rendezvous
+from sim.scenario import Scenario
+from sim.sensors import PadTagGeometry
+from sim.world import World
+
+G_M_S2 = 9.80665
+
+_ABORT_STATES = frozenset(
+    {
+        MissionState.ABORT,
+        MissionState.HOLD,
+        MissionState.FAILSAFE_RTL,
+        MissionState.FAILSAFE_LAND,
+        MissionState.LINK_LOST,
+    }
+)
+"""Entering one of these is the mission giving up by its own decision: an abort."""
+
+_TRACKING_STATES = frozenset({MissionState.LANDING, MissionState.DESCENT, MissionState.CLIMB_BACK})
+
+
+class AutopilotMode(StrEnum):
+    """What the stand-in for PX4 is doing."""
+
+    DISARMED = "disarmed"
+    TAKEOFF = "takeoff"
+    HOLD = "hold"
+    OFFBOARD = "offboard"
+    KILLED = "killed"
+
+
+class StandInAutopilot:
+    """PX4's part in the lockstep world: arm, AUTO.TAKEOFF, AUTO.LOITER, offboard, kill.
+
+    Take-off climbs at ``takeoff_climb_rate_m_s`` to the take-off height over the point
+    where it started; hold brakes and keeps the position where it was entered. Both fly a
+    PD on the latest INS sample through the same drag-model attitude law guidance uses.
+    """
+
+    def __init__(self, world: World, settings: Settings, scenario: Scenario) -> None:
+        self.world = world
+        self.settings = settings
+        self.spec = scenario.sim
+        # Airborne starts hold where they are (armed) until the mission takes over.
+        self.mode = AutopilotMode.HOLD if world.airborne else AutopilotMode.DISARMED
+        self.armed = world.airborne
+        st = world.quad.state
+        self.home_ned_m = st.p_ned_m.copy()
+        if world.airborne:
+            self.home_ned_m[2] = world.ground_down_m_at(world._drone_s_m()) - world.gear_height_m
+        self.target_ned_m = st.p_ned_m.copy()
+        self.yaw_rad = euler_from_R_ned_from_body(st.R_ned_from_body)[2]
+        self.ins: InsMeasurement | None = None
+        self.offboard_active = False
+
+    def arm(self) -> None:
+        self.armed = True
+        self.world.quad.set_motors(True)
+        if self.mode is AutopilotMode.DISARMED:
+            self.mode = AutopilotMode.HOLD
+            self.target_ned_m = self.world.quad.state.p_ned_m.copy()
+
+    def takeoff(self, altitude_m: float) -> None:
+        if not self.armed:
+            return
+        self.mode = AutopilotMode.TAKEOFF
+        p = self._p()
+        self.target_ned_m = np.array([p[0], p[1], self.home_ned_m[2] - altitude_m])
+        self.offboard_active = False
+
+    def hold(self) -> None:
+        if self.mode is AutopilotMode.KILLED:
+            return
+        self.mode = AutopilotMode.HOLD
+        self.target_ned_m = self._p().copy()
+        self.offboard_active = False
+
+    def start_offboard(self) -> None:
+        if self.armed and self.mode is not AutopilotMode.KILLED:
+            self.mode = AutopilotMode.OFFBOARD
+            self.offboard_active = True
+
+    def kill(self) -> None:
+        self.mode = AutopilotMode.KILLED
+        self.armed = False
+        self.offboard_active = False
+        self.world.quad.set_motors(False)
+
+    def _p(self) -> FloatArray:
+        return self.ins.p_ned_m if self.ins is not None else self.world.quad.state.p_ned_m
+
+    def _v(self) -> FloatArray:
+        return self.ins.v_ned_m_s if self.ins is not None else self.world.quad.state.v_ned_m_s
+
+    def altitude_m(self) -> float:
+        """Height above home, up positive (PX4's relative altitude)."""
+        return float(self.home_ned_m[2] - self._p()[2])
+
+    def fly(self, t_s: float, dt_s: float) -> None:
+        """Command the quadrotor in TAKEOFF and HOLD (offboard setpoints come from outside)."""
+        if self.mode not in (AutopilotMode.TAKEOFF, AutopilotMode.HOLD) or not self.armed:
+            return
+        sp, af = self.spec, self.settings.airframe
+        p, v = self._p(), self._v()
+        e = self.target_ned_m - p
+        a_h = sp.hold_kp_1_s2 * e - sp.hold_kd_1_s * v
+        a_h[2] = 0.0
+        n = float(np.hypot(a_h[0], a_h[1]))
+        if n > sp.hold_max_accel_m_s2:
+            a_h *= sp.hold_max_accel_m_s2 / n
+        vz_cmd = max(-sp.takeoff_climb_rate_m_s, min(sp.takeoff_climb_rate_m_s, float(e[2])))
+        a_z = sp.hold_vz_gain_1_s * (vz_cmd - float(v[2]))
+        att = attitude_from_accel(
+            a_h, v, self.yaw_rad, af.mass_kg, af.drag_kd_kg_per_m, math.radians(af.max_tilt_deg)
+        )
+        thrust = thrust_from_accel(
+            a_z,
+            float(v[2]),
+            att.roll_rad,
+            att.pitch_rad,
+            af.hover_thrust,
+            af.mass_kg,
+            af.drag_kd_kg_per_m,
+        )
+        self.world.quad.command_euler(att.roll_rad, att.pitch_rad, self.yaw_rad, thrust)
+
+
+@dataclass(frozen=True, slots=True)
+class MissionEvent:
+    """A mission transition as it happened."""
+
+    t_s: float
+    state: str
+    reason: str
+
+
+@dataclass(slots=True)
+class TrialResult:
+    """What one trial gives: outcome, the judge's numbers and a few flight statistics."""
+
+    scenario: str
+    seed: int
+    outcome: Outcome
+    reason: str
+    t_end_s: float
+    touchdown_error_m: float | None
+    time_to_land_s: float | None
+    contact_v_vertical_m_s: float | None
+    contact_v_horizontal_m_s: float | None
+    contact_tilt_deg: float | None
+    max_tilt_deg: float
+    pitch_tracking_deg: tuple[float, float, float] | None
+    """(p2.5, median, p97.5) of the true pitch during steady tracking; None if none."""
+    pitch_in_band: float | None
+    """Share of steady-tracking time with the pitch inside ``sim.pitch_band_deg``."""
+    descents: int
+    final_state: str
+    """The mission's state at the end (at contact: what it was doing when the gear touched)."""
+    max_ahead_m: float
+    final_distance_m: float | None
+    events: list[MissionEvent] = field(default_factory=list)
+    wall_s: float = 0.0
+    sim_steps: int = 0
+    trace: FloatArray | None = None
+    """With ``record=True``: rows of :data:`TRACE_COLUMNS` at the control rate."""
+
+    def as_row(self) -> dict[str, object]:
+        """The per-trial row of the JSON summary."""
+        return {
+            "seed": self.seed,
+            "outcome": self.outcome.value,
+            "reason": self.reason,
+            "touchdown_error_m": _r(self.touchdown_error_m),
+            "time_to_land_s": _r(self.time_to_land_s),
+            "contact_v_vertical_m_s": _r(self.contact_v_vertical_m_s),
+            "contact_v_horizontal_m_s": _r(self.contact_v_horizontal_m_s),
+            "contact_tilt_deg": _r(self.contact_tilt_deg),
+            "max_tilt_deg": _r(self.max_tilt_deg),
+            "pitch_tracking_deg": (
+                None
+                if self.pitch_tracking_deg is None
+                else [_r(x) for x in self.pitch_tracking_deg]
+            ),
+            "pitch_in_band": _r(self.pitch_in_band),
+            "descents": self.descents,
+            "final_state": self.final_state,
+            "max_ahead_m": _r(self.max_ahead_m),
+            "final_distance_m": _r(self.final_distance_m),
+            "t_end_s": _r(self.t_end_s),
+        }
+
+
+def _r(x: float | None, nd: int = 4) -> float | None:
+    return None if x is None else round(float(x), nd)
+
+
+TRACE_COLUMNS = (
+    "t_s",
+    "forward_m",
+    "right_m",
+    "height_m",
+    "est_forward_m",
+    "est_right_m",
+    "est_height_m",
+    "roll_deg",
+    "pitch_deg",
+    "car_speed_m_s",
+    "state",
+    "thrust",
+    "tag_age_s",
+    "gimbal_detections",
+    "bottom_detections",
+)
+"""Columns of :attr:`TrialResult.trace`; ``state`` is the index in ``list(MissionState)``."""
+
+
+def _make_estimator(settings: Settings, world: World):  # type: ignore[no-untyped-def]
+    from app.estimator.filter import RelativeEstimator
+
+    return RelativeEstimator(settings.estimator, world.origin)
+
+
+def run_trial(
+    scenario: Scenario,
+    settings: Settings,
+    seed: int,
+    record: bool = False,
+    duration_s: float | None = None,
+    reference_physics: bool = False,
+) -> TrialResult:
+    """Fly one seeded trial of ``scenario`` with ``settings``; deterministic in ``seed``.
+
+    ``duration_s`` overrides the scenario's deadline (the benchmark runs a fixed length);
+    ``reference_physics`` steps the quadrotor with its numpy reference (the bench's anchor).
+    """
+    wall0 = time.perf_counter()
+    world = World(
+        scenario,
+        settings.airframe,
+        seed,
+        reference_physics=reference_physics,
+        pad_tags=pad_tags_of(settings),
+    )
+    est = _make_estimator(settings, world)
+    guidance = GuidanceController(settings.guidance, settings.airframe)
+    mission = MissionMachine(settings.mission, settings.guidance)
+    autopilot = StandInAutopilot(world, settings, scenario)
+    consistency = ConsistencyMonitor(settings.vehicle.failsafe)
+
+    sim = scenario.sim
+    deadline = sim.duration_s if duration_s is None else duration_s
+    tasks = settings.vehicle.tasks
+    n_est = _divisor(sim.physics_rate_hz, settings.estimator.rate_hz, "estimator.rate_hz")
+    n_gd = _divisor(sim.physics_rate_hz, tasks.guidance_rate_hz, "vehicle.tasks.guidance_rate_hz")
+    n_ms = _divisor(sim.physics_rate_hz, tasks.mission_rate_hz, "vehicle.tasks.mission_rate_hz")
+    n_gb = _divisor(sim.physics_rate_hz, tasks.gimbal_rate_hz, "vehicle.tasks.gimbal_rate_hz")
+    dt_gd = n_gd * world.dt_s
+    lever_g = world.gimbal_camera.lever_arm_body_m
+    target_speed = scenario.car.target_speed_m_s
+    states = list(MissionState)
+    rendezvous = scenario.kind == "rendezvous"
+    window_start = deadline - scenario.rendezvous.final_window_s
+
+    last_tag_t: float | None = None
+    last_phone_arrival: float | None = None
+    mode: GuidanceMode | None = None
+    out: GuidanceOutput | None = None
+    e: Estimate | None = None
+    e_stale = False
+    ready = False
+    state = mission.state
+    events: list[MissionEvent] = []
+    pitch_samples: list[float] = []
+    trace_rows: list[list[float]] = []
+    descents = 0
+    max_ahead = -math.inf
+    final_window: list[float] = []
+    verdict: Verdict | None = None
+    step = 0
+
+    while world.t_s < deadline - 1e-9:
+        contact = world.step()
+        step += 1
+        t = world.t_s
+        if contact is not None:
+            verdict = judge_contact(contact, scenario.pad)
+            break
+        world.sample_sensors()
+
+        # ---- the filter ticker: fuse what arrived, then predict to now (as in flight).
+        if step % n_est == 0:
+            arrived = world.arrived(t)
+            if arrived:
+                was_ready = ready
+                for m in arrived:
+                    if isinstance(m, InsMeasurement):
+                        autopilot.ins = m
+                    elif isinstance(m, TagDetection):
+                        last_tag_t = m.t_s if last_tag_t is None else max(last_tag_t, m.t_s)
+                    else:
+                        last_phone_arrival = t
+                    status = est.fuse(m)
+                    if was_ready:
+                        consistency.record(t, _kind(m), not bool(getattr(status, "fused", True)))
+                ready = bool(est.initialized)
+            if ready:
+                est.predict(t)
+                e_stale = True
+        if e_stale and (step % n_gd == 0 or step % n_ms == 0 or step % n_gb == 0):
+            # The estimate is read by the loops below: only build it when one runs.
+            e = est.estimate()
+            e_stale = False
+        tag_age = None if last_tag_t is None else max(0.0, t - last_tag_t)
+
+        # ---- guidance: a setpoint in offboard, else the stand-in autopilot flies.
+        if step % n_gd == 0:
+            yaw_ins = euler_from_R_ned_from_body(world.ins.attitude(world.truth))[2]
+            if mode is not None and e is not None and autopilot.mode is _OFFBOARD:
+                if out is None:
+                    guidance.reset(yaw_ins)  # a fresh take-over, as START_OFFBOARD does
+                out = guidance.update(t, e, mode, tag_age, yaw_ins)
+                sp = out.setpoint
+                world.quad.command_euler(sp.roll_rad, sp.pitch_rad, sp.yaw_rad, sp.thrust)
+            else:
+                out = None
+            autopilot.fly(t, dt_gd)
+            world.gimbal.step(dt_gd)
+
+        # ---- gimbal pointing: at the estimated pad (the tag when seen, else the LOS).
+        if step % n_gb == 0 and e is not None:
+            R_nb = world.truth.R_ned_from_body
+            world.gimbal.point(e.p_a_ned_m - (e.p_m_ned_m + R_nb @ lever_g))
+
+        # ---- the mission machine.
+        if step % n_ms == 0:
+            consistency.update(t)
+            inputs = MissionInputs(
+                t_s=t,
+                armed=autopilot.armed,
+                in_air=world.airborne and world.quad.state.motors_on,
+                altitude_m=autopilot.altitude_m(),
+                tag_age_s=tag_age,
+                phone_age_s=None if last_phone_arrival is None else t - last_phone_arrival,
+                estimator_healthy=not consistency.tripped,
+                offboard_active=autopilot.offboard_active,
+                start_requested=ready,
+                preflight_ok=ready,
+            )
+            if out is not None and mode is not None:
+                inputs = inputs.with_guidance(out)
+            elif e is not None:
+                inputs = inputs.with_estimate(e)
+            ms = mission.step(inputs)
+            state = ms.state
+            if ms.changed:
+                events.append(MissionEvent(t, ms.state.value, ms.reason))
+                if ms.state is MissionState.DESCENT:
+                    descents += 1
+            for action in ms.actions:
+                if action is Action.START_OFFBOARD:
+                    out = None  # guidance restarts from the vehicle's yaw
+                _act(action, autopilot, settings)
+            est.set_phase(ms.flight_phase)
+            if ms.state in _ABORT_STATES:
+                verdict = Verdict(Outcome.ABORT, f"{ms.state.value}: {ms.reason}", t)
+                break
+            mode = ms.guidance_mode if autopilot.mode is _OFFBOARD else None
+
+        # ---- statistics (at the guidance rate).
+        if step % n_gd:
+            continue
+        fwd, right, height = world.pad_relative()
+        if state is not MissionState.TAKEOFF and state is not MissionState.PREFLIGHT:
+            max_ahead = max(max_ahead, fwd)
+        if rendezvous and t >= window_start:
+            final_window.append(math.hypot(fwd, right))
+        roll, pitch, _ = world.quad.euler_rad()
+        if (
+            state in _TRACKING_STATES
+            and target_speed > 0.0
+            and abs(world.car_state.speed_m_s - target_speed)
+            <= sim.steady_speed_tolerance * target_speed
+        ):
+            pitch_samples.append(math.degrees(pitch))
+        if record:
+            ef = er = eh = math.nan
+            if e is not None:
+                c, s_ = math.cos(world.car_state.heading_rad), math.sin(world.car_state.heading_rad)
+                u = e.p_rel_ned_m
+                ef, er, eh = -(c * u[0] + s_ * u[1]), -(-s_ * u[0] + c * u[1]), float(u[2])
+            trace_rows.append(
+                [
+                    t,
+                    fwd,
+                    right,
+                    height,
+                    ef,
+                    er,
+                    eh,
+                    math.degrees(roll),
+                    math.degrees(pitch),
+                    world.car_state.speed_m_s,
+                    float(states.index(state)),
+                    math.nan if out is None else out.setpoint.thrust,
+                    math.nan if tag_age is None else tag_age,
+                    float(world.gimbal_camera.detections),
+                    float(world.bottom_camera.detections),
+                ]
+            )
+
+    t_end = world.t_s
+    if verdict is None:
+        if scenario.kind == "rendezvous":
+            verdict = judge_rendezvous(t_end, final_window, max_ahead, scenario.rendezvous)
+        else:
+            verdict = Verdict(Outcome.TIMEOUT, f"no contact by {deadline:.0f} s", t_end)
+    pitch_stats = None
+    in_band = None
+    if pitch_samples:
+        arr = np.asarray(pitch_samples)
+        q = np.percentile(arr, [2.5, 50.0, 97.5])
+        pitch_stats = (float(q[0]), float(q[1]), float(q[2]))
+        lo, hi = sorted(sim.pitch_band_deg)
+        in_band = float(np.mean((arr >= lo) & (arr <= hi)))
+    landed = verdict.outcome is Outcome.LANDED
+    return TrialResult(
+        scenario=scenario.name,
+        seed=seed,
+        outcome=verdict.outcome,
+        reason=verdict.reason,
+        t_end_s=t_end,
+        touchdown_error_m=verdict.touchdown_error_m,
+        time_to_land_s=verdict.t_s if landed else None,
+        contact_v_vertical_m_s=verdict.v_vertical_m_s,
+        contact_v_horizontal_m_s=verdict.v_horizontal_m_s,
+        contact_tilt_deg=verdict.tilt_deg,
+        max_tilt_deg=math.degrees(world.max_tilt_rad),
+        pitch_tracking_deg=pitch_stats,
+        pitch_in_band=in_band,
+        descents=descents,
+        final_state=mission.state.value,
+        max_ahead_m=max_ahead if math.isfinite(max_ahead) else 0.0,
+        final_distance_m=final_window[-1] if final_window else verdict.touchdown_error_m,
+        events=events,
+        wall_s=time.perf_counter() - wall0,
+        sim_steps=step,
+        trace=np.array(trace_rows) if record else None,
+    )
+
+
+_OFFBOARD = AutopilotMode.OFFBOARD
+
+
+def _divisor(physics_rate_hz: float, rate_hz: float, name: str) -> int:
+    """Physics steps per tick of a loop at ``rate_hz`` (which must divide the physics rate)."""
+    ratio = physics_rate_hz / rate_hz
+    n = int(round(ratio))
+    if n < 1 or abs(ratio - n) > 1e-9:
+        raise ValueError(
+            f"{name} = {rate_hz:g} Hz must divide the physics rate {physics_rate_hz:g} Hz "
+            "(scenario sim.physics_rate_hz)"
+        )
+    return n
+
+
+def pad_tags_of(settings: Settings) -> tuple[PadTagGeometry, ...]:
+    """The pad's tags as the camera pipeline knows them (settings.camera.pad)."""
+    return tuple(PadTagGeometry(t.tag_id, t.size_m, t.x_m, t.y_m) for t in settings.camera.pad.tags)
+
+
+def _kind(m: Measurement) -> str:
+    """Source name for the consistency monitor (as app/tasks/estimator.py names them)."""
+    if isinstance(m, TagDetection):
+        return f"camera_{m.camera.value}"
+    return type(m).__name__
+
+
+def _act(action: Action, autopilot: StandInAutopilot, settings: Settings) -> None:
+    if action is Action.ARM:
+        autopilot.arm()
+    elif action is Action.TAKEOFF:
+        autopilot.takeoff(settings.mission.takeoff_altitude_m)
+    elif action is Action.START_OFFBOARD:
+        autopilot.start_offboard()
+    elif action is Action.KILL_MOTORS:
+        autopilot.kill()
+    elif action in (Action.HOLD, Action.RTL, Action.LAND, Action.RELEASE_TO_PX4):
+        autopilot.hold()
+    # CLIMB_AWAY is flown by guidance (GuidanceMode.CLIMB_AWAY) in offboard.

@@ -1,0 +1,577 @@
+"""Simulated sensors: the drone's INS, the car phone's GPS and IMU, two tag cameras, a gimbal.
+
+Each sensor is sampled by the lockstep world when its next sample is due
+(:attr:`Sensor.next_t_s`), from a :class:`Truth` snapshot, and returns a typed measurement
+of :mod:`app.measurements` (or ``None`` when the sample is lost) stamped with the time it
+was true (``t_s``) and the time it reaches the application (``t_arrival_s``). Every sensor
+draws from its own seeded generator, so switching one off leaves the others' noise alone.
+``with_noise=False`` gives ground truth through the same code path (RotorPy's idea).
+
+The cameras are geometric: field of view, range, obliquity, detection probability and
+pixel noise turned into position noise (lateral sigma_px r / f / 2, along the ray
+sigma_px r^2 / (f s)); rendered images (camera issue) plug in behind the same interface.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from app.frames import (
+    FloatArray,
+    GeodeticOrigin,
+    R_body_from_bottom_cam,
+    R_ned_from_gimbal_cam,
+    ned_to_geodetic,
+    wrap_pi,
+)
+from app.measurements import (
+    CameraId,
+    InsMeasurement,
+    PhoneGpsFix,
+    PhoneImuSample,
+    TagDetection,
+)
+from sim.scenario import CameraSpec, CarSpec, GimbalSpec, InsSpec, PhoneGpsSpec, PhoneImuSpec
+
+
+@dataclass(slots=True)
+class Truth:
+    """Ground truth of the world at ``t_s``, updated in place by the lockstep world.
+
+    Drone (m) and pad (a) in NED; ``R_ned_from_body`` is the drone's attitude.
+    """
+
+    t_s: float = 0.0
+    p_m_ned_m: FloatArray = field(default_factory=lambda: np.zeros(3))
+    v_m_ned_m_s: FloatArray = field(default_factory=lambda: np.zeros(3))
+    a_m_ned_m_s2: FloatArray = field(default_factory=lambda: np.zeros(3))
+    R_ned_from_body: FloatArray = field(default_factory=lambda: np.eye(3))
+    p_a_ned_m: FloatArray = field(default_factory=lambda: np.zeros(3))
+    v_a_ned_m_s: FloatArray = field(default_factory=lambda: np.zeros(3))
+    a_a_ned_m_s2: FloatArray = field(default_factory=lambda: np.zeros(3))
+    car_heading_rad: float = 0.0
+
+
+def small_rotation(w_rad: FloatArray) -> FloatArray:
+    """Rodrigues' rotation matrix of a rotation vector (used for small attitude errors)."""
+    x, y, z = float(w_rad[0]), float(w_rad[1]), float(w_rad[2])
+    th = math.sqrt(x * x + y * y + z * z)
+    if th < 1e-12:
+        return np.eye(3)
+    kx, ky, kz = x / th, y / th, z / th
+    s, c = math.sin(th), math.cos(th)
+    v = 1.0 - c
+    return np.array(
+        [
+            [c + kx * kx * v, kx * ky * v - kz * s, kx * kz * v + ky * s],
+            [ky * kx * v + kz * s, c + ky * ky * v, ky * kz * v - kx * s],
+            [kz * kx * v - ky * s, kz * ky * v + kx * s, c + kz * kz * v],
+        ]
+    )
+
+
+class _GaussMarkov:
+    """First-order Gauss-Markov vector, exact discretisation, stationary start."""
+
+    def __init__(self, sigma: FloatArray, tau_s: float, rng: np.random.Generator) -> None:
+        self.sigma = np.asarray(sigma, dtype=float)
+        self.tau_s = tau_s
+        self.value = self.sigma * rng.standard_normal(len(self.sigma))
+        self._t_s: float | None = None
+
+    def at(self, t_s: float, rng: np.random.Generator) -> FloatArray:
+        if self._t_s is not None and t_s > self._t_s:
+            phi = math.exp(-(t_s - self._t_s) / self.tau_s)
+            self.value = phi * self.value + self.sigma * math.sqrt(
+                1.0 - phi * phi
+            ) * rng.standard_normal(len(self.sigma))
+        self._t_s = t_s
+        return self.value
+
+
+class Sensor:
+    """A periodic sensor: :meth:`due` says whether to sample, ``sample`` makes the reading."""
+
+    def __init__(self, rate_hz: float, rng: np.random.Generator, with_noise: bool) -> None:
+        self.period_s = 1.0 / rate_hz
+        self.rng = rng
+        self.with_noise = with_noise
+        # A random phase so that sensors of equal rate do not all fire on the same tick.
+        self.next_t_s = float(rng.uniform(0.0, self.period_s))
+
+    def due(self, t_s: float) -> bool:
+        """True (and schedules the next sample) when a sample is due at ``t_s``."""
+        if t_s + 1e-9 < self.next_t_s:
+            return False
+        self.next_t_s += self.period_s
+        if self.next_t_s <= t_s:  # fell behind (a coarse tick): skip, do not burst
+            self.next_t_s = t_s + self.period_s
+        return True
+
+
+class Ins(Sensor):
+    """The drone's INS (paper eq. 5): p, v, gravity-compensated a in NED, and attitude.
+
+    Over the car (within the roof's footprint, blended over ``flow_blend_m`` around it, and
+    lower than ``flow_max_height_m``) optical flow sees the roof, and the horizontal velocity
+    reads the velocity relative to the car: v_m - w v_a with w in [0, 1].
+    """
+
+    def __init__(
+        self,
+        spec: InsSpec,
+        car: CarSpec,
+        rng: np.random.Generator,
+        with_noise: bool = True,
+    ) -> None:
+        super().__init__(spec.rate_hz, rng, with_noise)
+        self.spec = spec
+        self._half_len = car.roof_length_m / 2.0
+        self._half_wid = car.roof_width_m / 2.0
+        self._bias = _GaussMarkov(np.full(3, spec.bias_p_sigma_m), spec.bias_p_tau_s, rng)
+        att = math.radians(spec.attitude_sigma_deg)
+        self.R_body_err = small_rotation(att * rng.standard_normal(3)) if with_noise else np.eye(3)
+        self.last_flow_weight = 0.0
+
+    def flow_weight(self, truth: Truth) -> float:
+        """How much of the flow camera's view is the car roof (0 = ground, 1 = roof)."""
+        if not self.spec.flow_over_car:
+            return 0.0
+        d = truth.p_m_ned_m - truth.p_a_ned_m
+        height = -float(d[2])
+        if height > self.spec.flow_max_height_m or height < 0.0:
+            return 0.0
+        c, s = math.cos(truth.car_heading_rad), math.sin(truth.car_heading_rad)
+        fwd = c * float(d[0]) + s * float(d[1])
+        right = -s * float(d[0]) + c * float(d[1])
+        out_f = max(0.0, abs(fwd) - self._half_len)
+        out_r = max(0.0, abs(right) - self._half_wid)
+        out = math.hypot(out_f, out_r)
+        return max(0.0, 1.0 - out / self.spec.flow_blend_m)
+
+    def sample(self, truth: Truth) -> InsMeasurement:
+        sp = self.spec
+        t = truth.t_s
+        w = self.flow_weight(truth)
+        self.last_flow_weight = w
+        v = truth.v_m_ned_m_s.copy()
+        if w > 0.0:
+            v[0] -= w * truth.v_a_ned_m_s[0]
+            v[1] -= w * truth.v_a_ned_m_s[1]
+        p = truth.p_m_ned_m.copy()
+        a = truth.a_m_ned_m_s2.copy()
+        if self.with_noise:
+            n = self.rng.standard_normal(9)
+            p += self._bias.at(t, self.rng) + sp.sigma_p_m * n[0:3]
+            v += sp.sigma_v_m_s * n[3:6]
+            a += sp.sigma_a_m_s2 * n[6:9]
+        return InsMeasurement(
+            t_s=t, p_ned_m=p, v_ned_m_s=v, a_ned_m_s2=a, t_arrival_s=t + sp.latency_s
+        )
+
+    def attitude(self, truth: Truth) -> FloatArray:
+        """The INS's attitude R^N_B (true attitude with a constant small error)."""
+        return np.asarray(truth.R_ned_from_body @ self.R_body_err)
+
+
+class PhoneGps(Sensor):
+    """The car phone's GPS: 1 Hz fixes, late, with a slow bias and accuracy-scaled noise.
+
+    The error's white part has 1-sigma ``noise_per_accuracy`` x the accuracy the phone
+    reports for that fix; the slow part is a Gauss-Markov bias. Altitude carries the datum
+    offset (browsers report above the ellipsoid). Speed and heading come from the true
+    ground velocity with noise; no heading below ``heading_min_speed_m_s``.
+    """
+
+    def __init__(
+        self,
+        spec: PhoneGpsSpec,
+        origin: GeodeticOrigin,
+        rng: np.random.Generator,
+        with_noise: bool = True,
+    ) -> None:
+        super().__init__(spec.rate_hz, rng, with_noise)
+        self.spec = spec
+        self.origin = origin
+        self._bias = _GaussMarkov(
+            np.array([spec.bias_sigma_m, spec.bias_sigma_m, spec.vertical_bias_sigma_m]),
+            spec.bias_tau_s,
+            rng,
+        )
+        self.clock_error_s = (
+            spec.clock_sigma_s * float(rng.standard_normal()) if with_noise else 0.0
+        )
+        self.lost = 0
+
+    def sample(self, truth: Truth) -> PhoneGpsFix | None:
+        sp = self.spec
+        t = truth.t_s
+        p = truth.p_a_ned_m.copy()
+        vn, ve = float(truth.v_a_ned_m_s[0]), float(truth.v_a_ned_m_s[1])
+        speed = math.hypot(vn, ve)
+        heading = math.atan2(ve, vn)
+        h_acc, v_acc = sp.h_accuracy_m, sp.v_accuracy_m
+        latency = sp.latency_s
+        clock = 0.0
+        if self.with_noise:
+            rng = self.rng
+            bias = self._bias.at(t, rng)  # the bias evolves even when the fix is lost
+            if rng.uniform() < sp.dropout_probability:
+                self.lost += 1
+                return None
+            u = rng.uniform(-1.0, 1.0, 2)
+            h_acc *= 1.0 + sp.h_accuracy_spread * float(u[0])
+            v_acc *= 1.0 + sp.h_accuracy_spread * float(u[1])
+            n = rng.standard_normal(5)
+            k = sp.noise_per_accuracy
+            p[0] += bias[0] + k * h_acc * n[0]
+            p[1] += bias[1] + k * h_acc * n[1]
+            p[2] += bias[2] + k * v_acc * n[2]
+            speed = max(0.0, speed + sp.speed_sigma_m_s * float(n[3]))
+            heading_sigma = sp.speed_sigma_m_s / max(speed, 0.5)
+            heading += heading_sigma * float(n[4])
+            latency += sp.latency_jitter_s * float(rng.uniform(-1.0, 1.0))
+            clock = self.clock_error_s
+        heading_out: float | None = None
+        if speed >= sp.heading_min_speed_m_s:
+            heading_out = wrap_pi(heading) % (2.0 * math.pi)
+        lat, lon, alt = ned_to_geodetic(p, self.origin)
+        return PhoneGpsFix(
+            t_s=t + clock,
+            lat_deg=lat,
+            lon_deg=lon,
+            alt_m=alt + sp.altitude_offset_m,
+            h_accuracy_m=h_acc,
+            v_accuracy_m=v_acc,
+            speed_m_s=speed,
+            heading_rad=heading_out,
+            t_arrival_s=t + max(0.0, latency),
+        )
+
+
+class PhoneImu(Sensor):
+    """The car phone's IMU: the pad's NED acceleration with white noise and a constant bias."""
+
+    def __init__(
+        self, spec: PhoneImuSpec, rng: np.random.Generator, with_noise: bool = True
+    ) -> None:
+        super().__init__(spec.rate_hz, rng, with_noise)
+        self.spec = spec
+        self.bias_m_s2 = (
+            spec.bias_sigma_m_s2 * rng.standard_normal(3) if with_noise else np.zeros(3)
+        )
+
+    def sample(self, truth: Truth) -> PhoneImuSample | None:
+        sp = self.spec
+        a = truth.a_a_ned_m_s2.copy()
+        if self.with_noise:
+            if sp.dropout_probability > 0.0 and self.rng.uniform() < sp.dropout_probability:
+                return None
+            a += self.bias_m_s2 + sp.sigma_m_s2 * self.rng.standard_normal(3)
+        t = truth.t_s
+        return PhoneImuSample(t_s=t, a_ned_m_s2=a, t_arrival_s=t + sp.latency_s)
+
+
+@dataclass(frozen=True, slots=True)
+class PadTagGeometry:
+    """One tag on the pad: id, edge [m], centre in the pad frame (x forward, y right) [m]."""
+
+    tag_id: int
+    size_m: float
+    x_m: float = 0.0
+    y_m: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class TagView:
+    """Where the tag appears to a camera (noise-free geometry)."""
+
+    visible: bool
+    reason: str
+    range_m: float = math.nan
+    u_px: float = math.nan
+    v_px: float = math.nan
+    half_size_px: float = math.nan
+
+
+class TagCamera(Sensor):
+    """A geometric AprilTag camera (pinhole or equidistant fisheye) looking at the pad's tags.
+
+    :meth:`view` decides a tag's visibility from geometry alone (range, obliquity, all four
+    corners inside the image); :meth:`sample` tries the tags largest first with their
+    detection probability (ranges scale with tag size) and returns a :class:`TagDetection`
+    of the pad's centre in the camera frame, as the camera pipeline reports it, with the
+    noise of the tag that was found, the camera's orientation (with its own error), the
+    body attitude and the lever arm. Without ``tags`` the pad carries one centred tag of
+    ``spec.tag_size_m``.
+    """
+
+    def __init__(
+        self,
+        spec: CameraSpec,
+        camera: CameraId,
+        rng: np.random.Generator,
+        with_noise: bool = True,
+        tags: tuple[PadTagGeometry, ...] | None = None,
+    ) -> None:
+        super().__init__(spec.rate_hz, rng, with_noise)
+        self.spec = spec
+        self.camera = camera
+        self.tags = tags if tags else (PadTagGeometry(0, spec.tag_size_m, 0.0, 0.0),)
+        self.tags = tuple(sorted(self.tags, key=lambda t: -t.size_m))
+        self.lever_arm_body_m = np.array(spec.lever_arm_body_m, dtype=float)
+        self._lever = tuple(float(v) for v in spec.lever_arm_body_m)
+        self.cx = spec.width_px / 2.0
+        self.cy = spec.height_px / 2.0
+        half_fov = math.radians(spec.fov_deg) / 2.0
+        if spec.model == "pinhole":
+            self.f_px = self.cx / math.tan(half_fov)
+        else:  # equidistant: r = f theta, the diagonal spans the diagonal field of view
+            self.f_px = math.hypot(self.cx, self.cy) / half_fov
+        self._cos_max_obl = math.cos(math.radians(spec.max_obliquity_deg))
+        self._att_sigma_rad = math.radians(spec.attitude_sigma_deg)
+        self._pinhole = spec.model == "pinhole"
+        self.detections = 0
+        self.misses = 0
+
+    def _pixel(self, x: float, y: float, z: float) -> tuple[float, float] | None:
+        """Pixel of one camera-frame point, or None behind a pinhole camera.
+
+        Pinhole: u = c_x + f x / z. Equidistant fisheye: r = f theta along the azimuth.
+        """
+        if self._pinhole:
+            if z <= 1e-6:
+                return None
+            return self.cx + self.f_px * x / z, self.cy + self.f_px * y / z
+        rho = math.sqrt(x * x + y * y)
+        if rho < 1e-12:
+            return self.cx, self.cy
+        k = self.f_px * math.atan2(rho, z) / rho
+        return self.cx + k * x, self.cy + k * y
+
+    def project(self, p_cam_m: FloatArray) -> FloatArray | None:
+        """Pixels (n, 2) of points (n, 3) in the camera frame; None if any is behind."""
+        out = []
+        for x, y, z in np.atleast_2d(p_cam_m).tolist():
+            uv = self._pixel(x, y, z)
+            if uv is None:
+                return None
+            out.append(uv)
+        return np.array(out)
+
+    def view(
+        self,
+        corners_cam_m: list[tuple[float, float, float]],
+        range_m: float,
+        cos_obliquity: float,
+    ) -> TagView:
+        """Is the tag, its corners in the camera frame, in view? Geometry only."""
+        sp = self.spec
+        if range_m < sp.min_range_m:
+            return TagView(False, "too close", range_m)
+        if range_m > sp.max_range_m:
+            return TagView(False, "too far", range_m)
+        if cos_obliquity < self._cos_max_obl:
+            return TagView(False, "oblique", range_m)
+        us: list[float] = []
+        vs: list[float] = []
+        for x, y, z in corners_cam_m:
+            uv = self._pixel(x, y, z)
+            if uv is None:
+                return TagView(False, "behind", range_m)
+            us.append(uv[0])
+            vs.append(uv[1])
+        u_min, u_max, v_min, v_max = min(us), max(us), min(vs), max(vs)
+        uc, vc = 0.25 * sum(us), 0.25 * sum(vs)
+        half_px = 0.5 * max(u_max - u_min, v_max - v_min)
+        m = sp.edge_margin_px
+        if u_min < m or v_min < m or u_max > sp.width_px - m or v_max > sp.height_px - m:
+            return TagView(False, "outside the image", range_m, uc, vc, half_px)
+        return TagView(True, "visible", range_m, uc, vc, half_px)
+
+    def _scale(self, tag_size_m: float | None) -> float:
+        return 1.0 if tag_size_m is None else tag_size_m / self.spec.tag_size_m
+
+    def max_range_m(self, tag_size_m: float | None = None) -> float:
+        """Farthest detection of a tag; ranges scale with the tag's size (its pixels)."""
+        return self.spec.max_range_m * self._scale(tag_size_m)
+
+    def detection_probability(self, range_m: float, tag_size_m: float | None = None) -> float:
+        """Best-case probability up to ``full_range_m``, falling linearly to 0 at ``max_range_m``
+        (both scaled by ``tag_size_m / spec.tag_size_m`` for another tag)."""
+        sp = self.spec
+        k = self._scale(tag_size_m)
+        full, far = sp.full_range_m * k, sp.max_range_m * k
+        if range_m <= full:
+            return sp.detection_probability
+        if far <= full:
+            return 0.0
+        return sp.detection_probability * max(0.0, 1.0 - (range_m - full) / (far - full))
+
+    def sigmas_m(self, range_m: float, tag_size_m: float | None = None) -> tuple[float, float]:
+        """(lateral, along-the-ray) 1-sigma of the tag position from corner pixel noise."""
+        sp = self.spec
+        size = sp.tag_size_m if tag_size_m is None else tag_size_m
+        lateral = sp.pixel_sigma_px * range_m / self.f_px / 2.0
+        depth = sp.pixel_sigma_px * range_m * range_m / (self.f_px * size)
+        return lateral, depth
+
+    def sample(
+        self,
+        truth: Truth,
+        R_ned_from_cam: FloatArray,
+        R_ned_from_body_reported: FloatArray,
+        R_cam_err: FloatArray | None = None,
+    ) -> TagDetection | None:
+        """One frame at ``truth.t_s`` with the camera at its true orientation ``R_ned_from_cam``.
+
+        ``R_ned_from_body_reported`` is the INS's attitude (it goes into the detection for the
+        lever-arm correction). The reported camera orientation carries a per-frame error.
+        """
+        sp = self.spec
+        # r = p_a - (p_m + R^N_B l_B): the pad's centre seen from the camera, in NED.
+        (b00, b01, b02), (b10, b11, b12), (b20, b21, b22) = truth.R_ned_from_body.tolist()
+        lx, ly, lz = self._lever
+        mn, me, md = truth.p_m_ned_m.tolist()
+        an, ae, ad = truth.p_a_ned_m.tolist()
+        rn = an - mn - (b00 * lx + b01 * ly + b02 * lz)
+        re = ae - me - (b10 * lx + b11 * ly + b12 * lz)
+        rd = ad - md - (b20 * lx + b21 * ly + b22 * lz)
+        range_m = math.sqrt(rn * rn + re * re + rd * rd)
+        # Cheap early outs before projecting corners: range, and the pad's normal is up
+        # (the ray runs camera -> pad, so cos(obliquity) = r_down / range).
+        if (
+            range_m < max(sp.min_range_m, 1e-6)
+            or range_m > self.max_range_m(self.tags[0].size_m) + 1.0
+            or rd < self._cos_max_obl * range_m
+        ):
+            self.misses += 1
+            return None
+        # Pad centre and the pad's axes (along and across the car) in the camera frame:
+        # rows v' R^N_cam = (R^cam_N v)'.
+        c, s = math.cos(truth.car_heading_rad), math.sin(truth.car_heading_rad)
+        cam = np.array([[rn, re, rd], [c, s, 0.0], [-s, c, 0.0]]) @ R_ned_from_cam
+        (px, py, pz), (fx, fy, fz), (gx, gy, gz) = cam.tolist()
+        rng = self.rng
+        found: PadTagGeometry | None = None
+        found_range = range_m
+        for tag in self.tags:
+            # The tag's centre and corners: pad centre + x f + y g, edges along f and g.
+            tx, ty, tz = (
+                px + tag.x_m * fx + tag.y_m * gx,
+                py + tag.x_m * fy + tag.y_m * gy,
+                (pz + tag.x_m * fz + tag.y_m * gz),
+            )
+            r_tag = math.sqrt(tx * tx + ty * ty + tz * tz)
+            if r_tag > self.max_range_m(tag.size_m):
+                continue
+            h = tag.size_m / 2.0
+            ax, ay, az = h * fx, h * fy, h * fz
+            bx, by, bz = h * gx, h * gy, h * gz
+            corners = [
+                (tx + ax + bx, ty + ay + by, tz + az + bz),
+                (tx + ax - bx, ty + ay - by, tz + az - bz),
+                (tx - ax - bx, ty - ay - by, tz - az - bz),
+                (tx - ax + bx, ty - ay + by, tz - az + bz),
+            ]
+            if not self.view(corners, r_tag, rd / range_m).visible:
+                continue
+            if self.with_noise and rng.uniform() >= self.detection_probability(r_tag, tag.size_m):
+                continue
+            found, found_range = tag, r_tag
+            break
+        if found is None:
+            self.misses += 1
+            return None
+        R_reported = R_ned_from_cam
+        if self.with_noise:
+            lateral, depth = self.sigmas_m(found_range, found.size_m)
+            n0, n1, n2 = rng.standard_normal(3).tolist()
+            # Isotropic lateral noise, rescaled along the ray u to the depth sigma:
+            # p + lateral n + (depth - lateral) (n . u) u.
+            ux, uy, uz = px / range_m, py / range_m, pz / range_m
+            k = (depth - lateral) * (n0 * ux + n1 * uy + n2 * uz)
+            px += lateral * n0 + k * ux
+            py += lateral * n1 + k * uy
+            pz += lateral * n2 + k * uz
+            if sp.outlier_probability > 0.0 and rng.uniform() < sp.outlier_probability:
+                d0, d1, d2 = rng.standard_normal(3).tolist()
+                dn = sp.outlier_m / max(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2), 1e-12)
+                px, py, pz = px + dn * d0, py + dn * d1, pz + dn * d2
+            if self._att_sigma_rad > 0.0:
+                err = (
+                    R_cam_err
+                    if R_cam_err is not None
+                    else small_rotation(self._att_sigma_rad * rng.standard_normal(3))
+                )
+                R_reported = R_ned_from_cam @ err
+        sigma: float | None = None
+        if sp.report_sigma:
+            lateral, depth = self.sigmas_m(found_range, found.size_m)
+            sigma = max(sp.sigma_floor_m, math.hypot(depth, range_m * self._att_sigma_rad))
+        self.detections += 1
+        t = truth.t_s
+        return TagDetection(
+            t_s=t,
+            camera=self.camera,
+            p_tag_cam_m=np.array([px, py, pz]),
+            R_ned_from_cam=R_reported,
+            sigma_m=sigma,
+            tag_id=found.tag_id,
+            t_arrival_s=t + sp.latency_s,
+            R_ned_from_body=R_ned_from_body_reported,
+            lever_arm_body_m=self.lever_arm_body_m,
+        )
+
+
+def R_ned_from_bottom_cam_of(R_ned_from_body: FloatArray) -> FloatArray:
+    """R^N_C of the rigidly mounted bottom camera."""
+    return np.asarray(R_ned_from_body @ R_body_from_bottom_cam)
+
+
+class Gimbal:
+    """A stabilised 2-axis gimbal (roll held level) pointing along a commanded NED direction.
+
+    The paper's gimbal centres the tag when seen and otherwise follows the filter's line of
+    sight; both are "point at the estimated pad", which :meth:`point` takes as a direction.
+    Each axis follows its target with a first-order lag and a rate limit, pitch within limits.
+    """
+
+    def __init__(self, spec: GimbalSpec, yaw0_rad: float = 0.0) -> None:
+        self.spec = spec
+        self.yaw_rad = yaw0_rad
+        self.pitch_rad = math.radians(max(spec.pitch_min_deg, -45.0))
+        self._yaw_target = self.yaw_rad
+        self._pitch_target = self.pitch_rad
+        self._max_rate = math.radians(spec.max_rate_deg_s)
+        self._pmin = math.radians(spec.pitch_min_deg)
+        self._pmax = math.radians(spec.pitch_max_deg)
+        self._R: FloatArray = R_ned_from_gimbal_cam(0.0, self.pitch_rad, self.yaw_rad)
+
+    def point(self, d_ned: FloatArray) -> None:
+        """Aim along ``d_ned`` (need not be unit); a zero vector keeps the current aim."""
+        n, e, d = float(d_ned[0]), float(d_ned[1]), float(d_ned[2])
+        h = math.hypot(n, e)
+        if h < 1e-6 and abs(d) < 1e-6:
+            return
+        if h > 1e-3:
+            self._yaw_target = math.atan2(e, n)
+        self._pitch_target = min(self._pmax, max(self._pmin, math.atan2(-d, h)))
+
+    def step(self, dt_s: float) -> None:
+        """Move towards the target for ``dt_s``."""
+        alpha = min(1.0, dt_s / self.spec.time_constant_s)
+        lim = self._max_rate * dt_s
+        dy = wrap_pi(self._yaw_target - self.yaw_rad)
+        dp = self._pitch_target - self.pitch_rad
+        self.yaw_rad = wrap_pi(self.yaw_rad + max(-lim, min(lim, alpha * dy)))
+        self.pitch_rad += max(-lim, min(lim, alpha * dp))
+        self._R = R_ned_from_gimbal_cam(0.0, self.pitch_rad, self.yaw_rad)
+
+    @property
+    def R_ned_from_cam(self) -> FloatArray:
+        """R^N_G of the camera on the gimbal."""
+        return self._R
