@@ -58,6 +58,539 @@ def settings_cmd(
     typer.echo(json.dumps(settings.model_dump(mode="json"), indent=2))
 
 
+@cli.command("pad")
+def pad_cmd(
+    out: Annotated[
+        Path | None, typer.Option("--out", "-o", help="SVG file to write (default: stdout).")
+    ] = None,
+    profile: SettingsOpt = None,
+) -> None:
+    """Write the landing pad (camera.pad layout) as a printable SVG at true scale."""
+    from app.camera.pad import pad_svg
+
+    settings = _settings(profile)
+    svg = pad_svg(settings.camera.pad)
+    if out is None:
+        typer.echo(svg, nl=False)
+    else:
+        out.write_text(svg)
+        size_mm = settings.camera.pad.size_m * 1000
+        typer.echo(f"wrote {out} ({size_mm:.0f} x {size_mm:.0f} mm; print at 100 %)", err=True)
+
+
+@bench_cli.command("detector")
+def bench_detector_cmd(
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON line only.")] = False,
+    frames: Annotated[int, typer.Option(min=10, max=2000, help="Frames in the sequence.")] = 150,
+    seed: Annotated[int, typer.Option(help="Sequence seed.")] = 3,
+    profile: SettingsOpt = None,
+) -> None:
+    """Our tag tracking vs pupil-apriltags full frame (decimate 1) and OpenCV's
+    ArucoDetector on one rendered approach-and-descent sequence."""
+    from sim.render import run_detector_bench
+
+    settings = _settings(profile)
+    report = run_detector_bench(settings.camera, frames, seed)
+    if not as_json:
+        for key, value in report.items():
+            typer.echo(f"{key:>42}: {value}", err=True)
+    typer.echo(json.dumps(report))
+    if not report["agree"]:
+        raise typer.Exit(1)
+
+
+@cli.command("sim")
+def sim_cmd(
+    scenario: Annotated[
+        str,
+        typer.Option("--scenario", help="Scenario name in scenarios/ or a path to a TOML file."),
+    ] = "straight-50kmh",
+    trials: Annotated[int, typer.Option(min=1, max=100_000, help="Number of trials.")] = 10,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the first trial (then +1 each).")] = 0,
+    jobs: Annotated[int, typer.Option(min=1, max=256, help="Worker processes.")] = 1,
+    json_out: Annotated[
+        Path | None, typer.Option("--json", help="Write the summary and per-trial rows here.")
+    ] = None,
+    profile: SettingsOpt = None,
+) -> None:
+    """Monte Carlo landings in the lockstep simulator, faster than real time."""
+    from sim.montecarlo import run_with_progress
+    from sim.scenario import ScenarioError, load_scenario
+
+    try:
+        sc = load_scenario(scenario)
+    except ScenarioError as exc:
+        typer.echo(f"rooflander: {exc}", err=True)
+        raise typer.Exit(2) from None
+    settings = _settings(profile or sc.settings or "sim")
+    summary = run_with_progress(sc, settings, trials, seed, jobs)
+    if json_out is not None:
+        json_out.write_text(json.dumps(summary, indent=1) + "\n")
+        typer.echo(f"wrote {json_out}", err=True)
+
+
+@bench_cli.command("estimator")
+def bench_estimator_cmd(
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON line only.")] = False,
+    steps: Annotated[int, typer.Option(min=100, max=1_000_000, help="Filter steps.")] = 20_000,
+    repeats: Annotated[int, typer.Option(min=1, max=50, help="Runs each; best kept.")] = 5,
+) -> None:
+    """Our 18-state filter core vs filterpy's KalmanFilter: predict + one 3-D update."""
+    from sim.bench_estimator import AnchorMissingError, run_bench
+
+    try:
+        report = run_bench(steps, repeats)
+    except AnchorMissingError as exc:
+        typer.echo(f"rooflander bench estimator: {exc}", err=True)
+        raise typer.Exit(1) from None
+    if not as_json:
+        for key, value in report.items():
+            typer.echo(f"{key:>22}: {value}", err=True)
+    typer.echo(json.dumps(report))
+    if not report["agree"]:
+        raise typer.Exit(1)
+
+
+@bench_cli.command("sim")
+def bench_sim_cmd(
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON line only.")] = False,
+    repeats: Annotated[int, typer.Option(min=1, max=20, help="Runs each; best kept.")] = 1,
+    profile: SettingsOpt = None,
+) -> None:
+    """Simulated seconds per wall second of one 60 s lockstep trial (vs numpy physics)."""
+    from sim.bench_sim import run_sim_bench
+
+    _settings(profile or "sim")
+    report = run_sim_bench(profile, repeats=repeats)
+    if not as_json:
+        for key, value in report.items():
+            typer.echo(f"{key:>28}: {value}", err=True)
+    typer.echo(json.dumps(report))
+    if not report["agree"]:
+        raise typer.Exit(1)
+
+
+@cli.command("phone-link")
+def phone_link_cmd(
+    profile: SettingsOpt = None,
+    duration: Annotated[
+        float | None, typer.Option(min=0.1, help="Stop after this many seconds (default: never).")
+    ] = None,
+    plain: Annotated[
+        bool, typer.Option("--plain", help="Log lines instead of the live table.")
+    ] = False,
+) -> None:
+    """Run the phone endpoint alone: pair the car's phone and see what arrives."""
+    import asyncio
+
+    from app.phone_link.monitor import run_monitor
+
+    settings = _settings(profile)
+    try:
+        asyncio.run(run_monitor(settings.phone_link, duration, plain))
+    except KeyboardInterrupt:
+        typer.echo("stopped", err=True)
+    except OSError as exc:
+        typer.echo(f"rooflander: phone link cannot listen: {exc}", err=True)
+        raise typer.Exit(1) from None
+
+
+def _flight_settings(profile: str | None, overrides: dict[str, object]) -> Settings:
+    """Settings with command-line overrides, or exit with the refusal message (exit 2)."""
+    try:
+        settings = load_settings(profile, overrides=overrides or None)
+    except SettingsError as exc:
+        typer.echo(f"rooflander: {exc}", err=True)
+        raise typer.Exit(2) from None
+    configure_logging(settings.log.level, settings.log.json_logs)
+    return settings
+
+
+@cli.command("fly")
+def fly_cmd(
+    profile: SettingsOpt = None,
+    connect: Annotated[
+        str | None,
+        typer.Option(
+            "--connect",
+            help="MAVSDK URL of the flight controller, e.g. udpin://0.0.0.0:14540 or "
+            "serial:///dev/ttyACM0:921600 (default: vehicle.connection_url).",
+        ),
+    ] = None,
+    dry_run: Annotated[
+        bool,
+        typer.Option("--dry-run", help="Connect and run the preflight checks only; never arm."),
+    ] = False,
+) -> None:
+    """Fly one mission on PX4 (SITL or hardware): preflight, take off, chase, land."""
+    import asyncio
+
+    from app.flight import FlightError, fly
+
+    overrides: dict[str, object] = {}
+    if connect is not None:
+        overrides["vehicle"] = {"connection_url": connect}
+    settings = _flight_settings(profile, overrides)
+    try:
+        report = asyncio.run(fly(settings, start=not dry_run))
+    except FlightError as exc:
+        typer.echo(f"rooflander: {exc}", err=True)
+        raise typer.Exit(exc.exit_code) from None
+    out = report.outcome
+    typer.echo(f"outcome: {out.state.value} ({out.reason})")
+    if out.error:
+        typer.echo(f"error: {out.error}", err=True)
+    if report.log_path is not None:
+        typer.echo(f"flight log: {report.log_path}")
+    ok = out.state.value == "landed" or (dry_run and out.error is None)
+    raise typer.Exit(0 if ok else 1)
+
+
+@cli.command("demo")
+def demo_cmd(
+    speed_kmh: Annotated[
+        float, typer.Option("--speed-kmh", min=0.0, max=200.0, help="The car's speed [km/h].")
+    ] = 50.0,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the world's noise.")] = 0,
+    scenario: Annotated[
+        str, typer.Option("--scenario", help="Scenario name in scenarios/ or a TOML path.")
+    ] = "straight-50kmh",
+    json_out: Annotated[
+        Path | None, typer.Option("--json", help="Write the outcome (sim's trial fields) here.")
+    ] = None,
+    phone: Annotated[
+        str,
+        typer.Option(
+            "--phone",
+            help="How the simulated phone talks: 'phone_link' (the endpoint's authenticated "
+            "wire format) or 'udp' (the plain feed).",
+        ),
+    ] = "phone_link",
+    verbose: Annotated[
+        bool, typer.Option("--verbose", "-v", help="Show the application's log lines too.")
+    ] = False,
+    ins: Annotated[
+        str,
+        typer.Option(
+            "--ins",
+            help="PX4's INS in the world: 'truth' (small errors) or 'scenario' (the "
+            "scenario's INS with the optical-flow velocity corruption over the car).",
+        ),
+    ] = "truth",
+    profile: SettingsOpt = None,
+) -> None:
+    """Take off, chase the car and land on its roof: the flight app over MAVSDK against the
+    bundled PX4-like autopilot and simulated world; prints each phase and the outcome."""
+    import asyncio
+
+    from sim.demo import demo_scenario, format_event, run_demo
+    from sim.scenario import ScenarioError
+
+    if phone not in ("phone_link", "udp"):
+        typer.echo("rooflander: --phone must be 'phone_link' or 'udp'", err=True)
+        raise typer.Exit(2)
+    if ins not in ("truth", "scenario"):
+        typer.echo("rooflander: --ins must be 'truth' or 'scenario'", err=True)
+        raise typer.Exit(2)
+    try:
+        sc = demo_scenario(scenario, speed_kmh)
+    except ScenarioError as exc:
+        typer.echo(f"rooflander: {exc}", err=True)
+        raise typer.Exit(2) from None
+    settings = _settings(profile or sc.settings or "sim")
+    if not verbose:
+        configure_logging("warning", settings.log.json_logs)
+    t0: list[float] = []
+
+    def show(ev: object) -> None:
+        from app.tasks.context import FlightEvent
+
+        assert isinstance(ev, FlightEvent)
+        if not t0:
+            t0.append(ev.t_s)
+        line = format_event(ev, t0[0])
+        if line is not None:
+            typer.echo(line)
+
+    typer.echo(
+        f"demo: {sc.name}, car to {sc.car.target_speed_kmh:g} km/h, seed {seed}; "
+        "flight app over MAVSDK <-> bundled autopilot on loopback UDP"
+    )
+    try:
+        result = asyncio.run(
+            run_demo(
+                settings,
+                sc,
+                seed,
+                phone_mode=phone,
+                on_event=show,
+                record=settings.flightlog.enabled,
+                ins_model=ins,
+            )
+        )
+    except (ValueError, RuntimeError) as exc:
+        typer.echo(f"rooflander: {exc}", err=True)
+        raise typer.Exit(1) from None
+    err = result.touchdown_error_m
+    typer.echo(
+        f"outcome: {result.outcome.upper()} ({result.reason})"
+        + (f"; touchdown {err:.2f} m off-centre" if err is not None else "")
+        + (f"; {result.time_to_land_s:.1f} s after start" if result.time_to_land_s else "")
+    )
+    if result.app.get("log"):
+        typer.echo(f"flight log: {result.app['log']}")
+        from app.report import write_report
+
+        try:
+            typer.echo(f"report: {write_report(Path(result.app['log'])).html}")
+        except (OSError, ValueError, RuntimeError) as exc:
+            typer.echo(f"rooflander: no report ({exc}); try rooflander report LOG", err=True)
+    if json_out is not None:
+        json_out.write_text(json.dumps(result.row(), indent=1) + "\n")
+        typer.echo(f"wrote {json_out}", err=True)
+    raise typer.Exit(0 if result.outcome == "landed" else 1)
+
+
+@cli.command("sitl")
+def sitl_cmd(
+    scenario: Annotated[
+        str | None, typer.Option("--scenario", help="Scenario name in scenarios/ or a TOML path.")
+    ] = None,
+    speed_kmh: Annotated[
+        float | None,
+        typer.Option("--speed-kmh", min=0.0, max=250.0, help="Replace the car's speed [km/h]."),
+    ] = None,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the world's noise.")] = 0,
+    host: Annotated[str, typer.Option(help="Where the links send (QGC / MAVSDK host).")] = (
+        "127.0.0.1"
+    ),
+    api_port: Annotated[int, typer.Option(help="API link: MAVSDK listens here.")] = 14540,
+    gcs_port: Annotated[int, typer.Option(help="GCS link: QGroundControl listens here.")] = 14550,
+    no_gcs: Annotated[bool, typer.Option("--no-gcs", help="Do not open the GCS link.")] = False,
+    api_local_port: Annotated[
+        int, typer.Option(help="API link's own port (PX4 SITL: 14580; 0 = any).")
+    ] = 14580,
+    gcs_local_port: Annotated[
+        int, typer.Option(help="GCS link's own port (PX4 SITL: 18570; 0 = any).")
+    ] = 18570,
+    phone_udp: Annotated[
+        str | None,
+        typer.Option(help="HOST:PORT of the flight app's phone-link UDP endpoint."),
+    ] = None,
+    phone_token: Annotated[
+        str | None, typer.Option(help="Pairing token the simulated phone signs with.")
+    ] = None,
+    duration_s: Annotated[
+        float, typer.Option("--duration", min=0.0, help="Stop after this long [s]; 0 = Ctrl-C.")
+    ] = 0.0,
+    profile: SettingsOpt = None,
+) -> None:
+    """Run the PX4-like autopilot with the car (and phone) alone, for QGroundControl,
+    MAVProxy or the flight app (``rooflander fly``) to connect to."""
+    import threading
+
+    from sim.autopilot import AutopilotSettings, LinkSettings, SitlRunner
+    from sim.autopilot.world_parts import scenario_world
+    from sim.scenario import ScenarioError
+
+    settings = _settings(profile or "sim")
+    base = AutopilotSettings(
+        api_link=LinkSettings(remote_host=host, remote_port=api_port, local_port=api_local_port),
+        gcs_link=LinkSettings(
+            enabled=not no_gcs, remote_host=host, remote_port=gcs_port, local_port=gcs_local_port
+        ),
+    )
+    phone_addr: tuple[str, int] | None = None
+    if phone_udp is not None:
+        h, _, p = phone_udp.rpartition(":")
+        if not h or not p.isdigit() or phone_token is None:
+            typer.echo("rooflander: --phone-udp needs HOST:PORT and --phone-token", err=True)
+            raise typer.Exit(2)
+        phone_addr = (h, int(p))
+    try:
+        world = scenario_world(
+            scenario,
+            base,
+            speed_kmh=speed_kmh,
+            seed=seed,
+            phone_address=phone_addr,
+            phone_token=phone_token,
+        )
+    except ScenarioError as exc:
+        typer.echo(f"rooflander: {exc}", err=True)
+        raise typer.Exit(2) from None
+    runner = SitlRunner(
+        world.settings,
+        settings.airframe,
+        parts=world.parts,
+        environment=world.environment,
+        nav_model=world.nav_model,
+    )
+    try:
+        runner.start()
+    except OSError as exc:
+        typer.echo(f"rooflander: cannot open the MAVLink ports: {exc}", err=True)
+        raise typer.Exit(1) from None
+    typer.echo(f"sitl: PX4-like autopilot (system 1) with {world.description}")
+    typer.echo(runner.vehicle.describe())
+    typer.echo(
+        f"connect: MAVSDK / rooflander fly --connect udpin://0.0.0.0:{api_port}; "
+        + (f"QGroundControl: UDP on {gcs_port}" if not no_gcs else "GCS link off")
+        + (f"; phone -> {phone_udp}" if phone_addr else "")
+    )
+    stop = threading.Event()
+    t_end = None if duration_s <= 0 else duration_s
+    try:
+        while True:
+            left = None if t_end is None else t_end - runner.snapshot().t_s
+            if stop.wait(5.0 if left is None else max(0.05, min(5.0, left))):
+                break
+            snap = runner.snapshot()
+            car = world.car.state
+            dist = float(((car.p_ned_m - snap.p_ned_m) ** 2).sum() ** 0.5)
+            typer.echo(
+                f"t {snap.t_s:6.1f} s  {snap.nav_state.name:<12} "
+                f"{'ARMED' if snap.armed else 'disarmed'}  alt {-snap.p_ned_m[2]:5.1f} m  "
+                f"car {car.speed_m_s * 3.6:5.1f} km/h, {dist:6.1f} m away"
+            )
+            if t_end is not None and snap.t_s >= t_end:
+                break
+    except KeyboardInterrupt:
+        typer.echo("sitl: stopping")
+    finally:
+        stats = runner.stats()
+        runner.stop()
+        typer.echo(
+            f"sitl: {stats.sim_t_s:.1f} s simulated in {stats.wall_s:.1f} s "
+            f"(dropped {stats.dropped_s:.2f} s)"
+        )
+
+
+@bench_cli.command("latency")
+def bench_latency_cmd(
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON line only.")] = False,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the demo flight.")] = 0,
+    speed_kmh: Annotated[
+        float, typer.Option("--speed-kmh", min=0.0, max=200.0, help="The car's speed [km/h].")
+    ] = 50.0,
+    profile: SettingsOpt = None,
+) -> None:
+    """Frame-to-setpoint and measurement-to-setpoint latency (p50/p95/p99) and CPU use of
+    the running flight application, over one demo flight (vs the synchronous floor)."""
+    from sim.bench_latency import run_latency_bench
+
+    settings = _settings(profile or "sim")
+    configure_logging("warning", settings.log.json_logs)
+    report = run_latency_bench(settings, seed=seed, speed_kmh=speed_kmh)
+    if not as_json:
+        for key, value in report.items():
+            typer.echo(f"{key:>28}: {value}", err=True)
+    typer.echo(json.dumps(report))
+    if not report["agree"]:
+        raise typer.Exit(1)
+
+
+@cli.command("replay")
+def replay_cmd(
+    log: Annotated[Path, typer.Argument(help="The flight log (.mcap) to replay.")],
+    profile: SettingsOpt = None,
+    guidance: Annotated[
+        bool, typer.Option("--guidance", help="Replay guidance too (open loop) and compare.")
+    ] = False,
+    json_out: Annotated[
+        Path | None, typer.Option("--json", help="Also write the findings here as JSON.")
+    ] = None,
+) -> None:
+    """Feed a flight log's recorded estimator calls through the estimator again (the log's
+    settings, or --settings) and compare with what was recorded."""
+    from app.replay import ReplayError, replay_log
+
+    if not log.exists():
+        typer.echo(f"rooflander: no such flight log: {log}", err=True)
+        raise typer.Exit(2)
+    settings = None if profile is None else _settings(profile)
+    try:
+        result = replay_log(
+            log,
+            None if settings is None else settings.estimator,
+            guidance=guidance,
+            guidance_settings=None if settings is None else settings.guidance,
+            airframe=None if settings is None else settings.airframe,
+        )
+    except ReplayError as exc:
+        typer.echo(f"rooflander: {exc}", err=True)
+        raise typer.Exit(2) from None
+    for line in result.lines():
+        typer.echo(line)
+    if json_out is not None:
+        json_out.write_text(json.dumps(result.as_dict(), indent=1) + "\n")
+        typer.echo(f"wrote {json_out}", err=True)
+    raise typer.Exit(0 if settings is not None or result.equal else 1)
+
+
+@cli.command("report")
+def report_cmd(
+    log: Annotated[Path, typer.Argument(help="The flight log (.mcap).")],
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", "-o", help="Directory for the report (default: LOG-report/)."),
+    ] = None,
+) -> None:
+    """The paper's figures from a flight log (PNG) and one self-contained HTML page."""
+    if not log.exists():
+        typer.echo(f"rooflander: no such flight log: {log}", err=True)
+        raise typer.Exit(2)
+    from app.report import write_report
+
+    files = write_report(log, out)
+    for path in files.figures.values():
+        typer.echo(f"wrote {path}", err=True)
+    typer.echo(f"wrote {files.summary}", err=True)
+    typer.echo(f"report: {files.html}")
+
+
+@cli.command("install-service")
+def install_service_cmd(
+    dry_run: Annotated[
+        bool, typer.Option("--dry-run", help="Print the unit file; write nothing.")
+    ] = False,
+    unit_dir: Annotated[Path, typer.Option(help="Where systemd reads system units.")] = Path(
+        "/etc/systemd/system"
+    ),
+    exec_path: Annotated[
+        Path | None, typer.Option("--exec", help="The rooflander program (default: this one).")
+    ] = None,
+    settings_file: Annotated[
+        Path, typer.Option(help="The settings file the daemon flies with.")
+    ] = Path("/etc/rooflander/settings.toml"),
+    user: Annotated[str, typer.Option(help="The dedicated system user.")] = "rooflander",
+) -> None:
+    """Write the systemd unit of the onboard daemon and print the remaining steps."""
+    from app.service import UNIT_NAME, UnitOptions, install_steps, render_unit, this_rooflander
+
+    opts = UnitOptions(exec_path or this_rooflander(), settings_file, user)
+    text = render_unit(opts)
+    unit_path = unit_dir / UNIT_NAME
+    if dry_run:
+        typer.echo(text, nl=False)
+    else:
+        try:
+            unit_path.write_text(text)
+        except OSError as exc:
+            typer.echo(f"rooflander: cannot write {unit_path}: {exc} (run with sudo?)", err=True)
+            raise typer.Exit(1) from None
+        typer.echo(f"wrote {unit_path}", err=True)
+    if opts.protect_home != "yes":
+        typer.echo(
+            f"note: {opts.exec_path} is in a home directory: the unit uses "
+            "ProtectHome=read-only (install under /opt for ProtectHome=yes)",
+            err=True,
+        )
+    typer.echo("then:", err=True)
+    for step in install_steps(opts, unit_path):
+        typer.echo(f"  {step}", err=True)
+
+
 def main() -> None:
     """Console-script entry point."""
     cli()

@@ -71,3 +71,12 @@ def test_bad_environment_override_is_named(monkeypatch: pytest.MonkeyPatch) -> N
         match=r"(?s)environment overrides ROOFLANDER_AIRFRAME__MASS_KG.*airframe.mass_kg = .-2.",
     ):
         load_settings()
+
+
+def test_unauthenticated_sim_feeds_stay_on_loopback(tmp_path: Path) -> None:
+    f = tmp_path / "feeds.toml"
+    f.write_text('[vehicle.feeds]\nhost = "0.0.0.0"\n')
+    with pytest.raises(SettingsError, match=r"vehicle.feeds.host = '0.0.0.0'.*loopback"):
+        load_settings(f)
+    f.write_text('[vehicle.feeds]\nhost = "127.0.0.2"\n')
+    assert load_settings(f).vehicle.feeds.host == "127.0.0.2"

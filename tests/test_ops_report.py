@@ -17,6 +17,7 @@ from app.cli import cli
 from app.config import load_settings
 from app.flightlog.reader import read_flight_log
 from app.flightlog.writer import FlightLogWriter
+from app.replay import replay_log
 from app.report import ReportFiles, write_report
 from app.report.data import load_flight_data
 from app.report.figures import DPI, FIGURE_NAMES, build_figures
@@ -197,6 +198,8 @@ def test_the_demo_writes_its_log_and_prints_its_report(
     ]
     assert s["pad_speed_m_s"]["max"] == pytest.approx(max(speeds), rel=1e-9)
     assert 12.0 < s["pad_speed_m_s"]["final"] < 16.0  # the car at 50 km/h
+    replayed = replay_log(log)
+    assert replayed.equal, replayed.lines()
 
 
 def test_a_log_without_estimates_still_reports(tmp_path: Path) -> None:

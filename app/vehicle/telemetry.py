@@ -1,0 +1,167 @@
+"""Pure helpers that turn PX4 telemetry into INS measurements on the vehicle clock.
+
+No asyncio and no clock reads here: every time is an argument, so the conversions are
+tested with made-up samples.
+
+* :class:`ClockMapper` maps the autopilot's boot-time stamps (``timestamp_us``) onto the
+  companion computer's monotonic clock with the smallest observed transport delay.
+* :class:`AttitudeHistory` keeps recent ``R_ned_from_body`` to rotate late camera fixes
+  and IMU samples.
+* :class:`InsAssembler` joins LOCAL_POSITION_NED (position, velocity) with HIGHRES_IMU
+  specific force rotated to NED and gravity-compensated (paper §3.2, INS model):
+  ``a_ned = R_ned_from_body f_body + g e_z``.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from collections import deque
+
+import numpy as np
+
+from app.frames import FloatArray
+from app.measurements import InsMeasurement
+from app.vehicle.interface import GRAVITY_M_S2
+
+E_Z = np.array([0.0, 0.0, 1.0])
+
+
+def ned_accel_from_specific_force(
+    R_ned_from_body: FloatArray, f_body_m_s2: FloatArray
+) -> FloatArray:
+    """Gravity-compensated NED acceleration from body FRD specific force (z ~ -g at rest)."""
+    return np.asarray(R_ned_from_body @ np.asarray(f_body_m_s2, dtype=float) + GRAVITY_M_S2 * E_Z)
+
+
+class ClockMapper:
+    """Remote stamps [us] to local time [s]: t_local = t_remote + min(arrival - remote).
+
+    The minimum over a sliding window is the least-delayed sample, so transport jitter
+    never makes a stamp look older than it is; the window lets a drifting clock follow.
+    """
+
+    def __init__(self, window_s: float = 10.0) -> None:
+        self.window_s = window_s
+        self._diffs: deque[tuple[float, float]] = deque()  # (arrival_s, offset_s), increasing
+        self.samples = 0
+
+    def observe(self, remote_us: int, arrival_s: float) -> float:
+        """Record one sample; return its time on the local clock."""
+        self.samples += 1
+        if remote_us <= 0:
+            return arrival_s
+        diff = arrival_s - remote_us * 1e-6
+        # Monotonic deque for a sliding-window minimum.
+        while self._diffs and self._diffs[-1][1] >= diff:
+            self._diffs.pop()
+        self._diffs.append((arrival_s, diff))
+        while self._diffs and self._diffs[0][0] < arrival_s - self.window_s:
+            self._diffs.popleft()
+        return remote_us * 1e-6 + self._diffs[0][1]
+
+    @property
+    def offset_s(self) -> float | None:
+        """Current local-minus-remote offset [s], or None before any stamped sample."""
+        return self._diffs[0][1] if self._diffs else None
+
+
+class AttitudeHistory:
+    """Recent (t_s, R_ned_from_body), oldest first, bounded by ``horizon_s``."""
+
+    def __init__(self, horizon_s: float) -> None:
+        self.horizon_s = horizon_s
+        self._t: list[float] = []
+        self._R: list[FloatArray] = []
+
+    def add(self, t_s: float, R_ned_from_body: FloatArray) -> None:
+        if self._t and t_s < self._t[-1]:
+            return  # out of order: keep the history sorted
+        self._t.append(t_s)
+        self._R.append(np.asarray(R_ned_from_body, dtype=float))
+        cut = bisect.bisect_left(self._t, t_s - self.horizon_s)
+        if cut > 0:
+            del self._t[:cut]
+            del self._R[:cut]
+
+    def latest(self) -> tuple[float, FloatArray] | None:
+        return (self._t[-1], self._R[-1]) if self._t else None
+
+    def at(self, t_s: float, max_gap_s: float = 0.1) -> FloatArray | None:
+        """The sample nearest ``t_s`` if one lies within ``max_gap_s``, else None."""
+        if not self._t:
+            return None
+        i = bisect.bisect_left(self._t, t_s)
+        best: int | None = None
+        for j in (i - 1, i):
+            if 0 <= j < len(self._t) and (
+                best is None or abs(self._t[j] - t_s) < abs(self._t[best] - t_s)
+            ):
+                best = j
+        if best is None or abs(self._t[best] - t_s) > max_gap_s:
+            return None
+        return self._R[best]
+
+
+class InsAssembler:
+    """Joins position/velocity with the IMU's NED acceleration into InsMeasurement.
+
+    Acceleration is the mean of the gravity-compensated NED accelerations of the IMU
+    samples since the previous INS measurement (a box filter at the INS rate), which
+    keeps the accelerometer's noise out of the filter's acceleration state.
+    """
+
+    def __init__(self, history: AttitudeHistory, max_accel_age_s: float = 0.2) -> None:
+        self.history = history
+        self.max_accel_age_s = max_accel_age_s
+        self._a_sum = np.zeros(3)
+        self._a_n = 0
+        self._a_last = np.zeros(3)
+        self._a_last_t: float | None = None
+        self.rejected = 0
+
+    def add_imu(self, t_s: float, f_body_m_s2: FloatArray) -> None:
+        """One IMU sample (body FRD specific force) at vehicle time ``t_s``."""
+        f = np.asarray(f_body_m_s2, dtype=float)
+        if not np.all(np.isfinite(f)):
+            self.rejected += 1
+            return
+        R = self.history.at(t_s)
+        if R is None:
+            latest = self.history.latest()
+            if latest is None:
+                return
+            R = latest[1]
+        a = ned_accel_from_specific_force(R, f)
+        self._a_sum += a
+        self._a_n += 1
+        self._a_last = a
+        self._a_last_t = t_s
+
+    def make(
+        self, t_s: float, p_ned_m: FloatArray, v_ned_m_s: FloatArray, t_arrival_s: float
+    ) -> InsMeasurement | None:
+        """An INS measurement at ``t_s``; None when inputs are not finite or no IMU yet."""
+        p = np.asarray(p_ned_m, dtype=float)
+        v = np.asarray(v_ned_m_s, dtype=float)
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
+            self.rejected += 1
+            return None
+        if self._a_n > 0:
+            a = self._a_sum / self._a_n
+        elif self._a_last_t is not None and abs(t_s - self._a_last_t) <= self.max_accel_age_s:
+            a = self._a_last.copy()
+        else:
+            a = None
+        self._a_sum = np.zeros(3)
+        self._a_n = 0
+        if a is None:
+            return None
+        return InsMeasurement(
+            t_s=t_s, p_ned_m=p, v_ned_m_s=v, a_ned_m_s2=np.asarray(a), t_arrival_s=t_arrival_s
+        )
+
+
+def finite(*values: float) -> bool:
+    """True when every value is a finite float."""
+    return all(math.isfinite(v) for v in values)

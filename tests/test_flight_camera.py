@@ -1,0 +1,85 @@
+"""The camera task's capture + detection source on rendered frames (real detector)."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from app.camera.capture import Frame
+from app.camera.config import CameraSourceSettings, SourceKind
+from app.config import load_settings
+from app.frames import R_ned_from_body
+from app.measurements import CameraId, TagDetection
+from app.tasks.camera import CameraPipelineSource
+from sim.render import CameraRenderer, RenderOptions, Scene, bottom_view, load_models, pad_in_camera
+
+
+class RenderedBottom:
+    """A FrameSource rendering the pad 2 m under the bottom camera at 20 Hz."""
+
+    def __init__(self, settings, height_m: float = 2.0) -> None:
+        _, model = load_models(settings)
+        self.renderer = CameraRenderer(model, Scene(settings.pad, seed=1))
+        self.pose, self.pad = bottom_view(height_m, offset_ned_m=(0.3, -0.2))
+        self.rng = np.random.default_rng(4)
+        self._closed = threading.Event()
+        self.seq = 0
+
+    def open(self) -> None:
+        self._closed.clear()
+
+    def read(self) -> Frame | None:
+        if self._closed.wait(0.05):
+            return None
+        t = time.monotonic()
+        img = self.renderer.render(self.pose, self.pad, RenderOptions(), self.rng)
+        self.seq += 1
+        return Frame(img, t, self.seq, t)
+
+    def close(self) -> None:
+        self._closed.set()
+
+
+@pytest.mark.timeout(60)
+async def test_camera_source_detects_the_pad_in_rendered_frames() -> None:
+    s = load_settings("sim")
+    cam = s.camera.model_copy(
+        update={
+            "gimbal": CameraSourceSettings(source=SourceKind.NONE),
+            "bottom": s.camera.bottom.model_copy(update={"source": SourceKind.SIM}),
+        }
+    )
+    rendered = RenderedBottom(cam)
+    level = R_ned_from_body(0.0, 0.0, 0.0)
+    src = CameraPipelineSource(
+        cam,
+        time.monotonic,
+        body_attitude_at=lambda t: level,
+        source_factory=lambda settings: rendered,
+    )
+    dets: list[TagDetection] = []
+    frames: list[CameraId] = []
+    enough = asyncio.Event()
+
+    def on_detection(d: TagDetection) -> None:
+        dets.append(d)
+        if len(dets) >= 5:
+            enough.set()
+
+    task = asyncio.create_task(src.run(on_detection, lambda c, t: frames.append(c)))
+    await asyncio.wait_for(enough.wait(), 30.0)
+    task.cancel()
+    await asyncio.gather(task, return_exceptions=True)
+    assert len(dets) >= 5, src.stats
+    assert set(frames) == {CameraId.BOTTOM}
+    truth = pad_in_camera(rendered.pose, rendered.pad)
+    for d in dets:
+        assert d.camera is CameraId.BOTTOM
+        np.testing.assert_allclose(d.p_tag_cam_m, truth, atol=0.05)
+        np.testing.assert_allclose(d.R_ned_from_cam, rendered.pose.R_ned_from_cam, atol=1e-9)
+    # Detection ran off the event loop: frames kept coming while we slept above.
+    assert src.stats[CameraId.BOTTOM].frames >= len(dets)
