@@ -55,8 +55,8 @@ def watchdog_interval_s(environ: dict[str, str] | None = None) -> float | None:
     """Half of ``$WATCHDOG_USEC`` in seconds (systemd's advice), or None when not set."""
     env = os.environ if environ is None else environ
     usec = env.get("WATCHDOG_USEC")
-    if not usec:
-        return None
+    if not usec or not usec.isdigit() or int(usec) == 0:
+        return None  # unset, or not a positive integer: no watchdog (never a crash)
     pid = env.get("WATCHDOG_PID")
     if pid and pid.isdigit() and int(pid) != os.getpid():
         return None

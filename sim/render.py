@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from app.camera.capture import Frame
 from app.camera.config import CameraSettings, PadLayout
 from app.camera.detector import PixelPrediction, RawTag, TagBackend
+from app.camera.gimbal import direction_angles
 from app.camera.model import CameraModel, LensModel, load_calibration
 from app.camera.pad import pad_raster, tag_corners_pad
 from app.camera.pipeline import CameraPipeline, calibration_path
@@ -416,10 +417,7 @@ def pad_in_camera(camera: CameraPose, pad: PadPose) -> FloatArray:
 
 def look_at_euler(p_from_ned_m: FloatArray, p_to_ned_m: FloatArray) -> tuple[float, float]:
     """Gimbal (pitch, yaw) [rad] whose optical axis points from one point to another."""
-    los = np.asarray(p_to_ned_m, dtype=float) - np.asarray(p_from_ned_m, dtype=float)
-    yaw = math.atan2(float(los[1]), float(los[0]))
-    pitch = -math.atan2(float(los[2]), math.hypot(float(los[0]), float(los[1])))
-    return pitch, yaw
+    return direction_angles(np.asarray(p_to_ned_m, dtype=float) - np.asarray(p_from_ned_m))
 
 
 def gimbal_view(

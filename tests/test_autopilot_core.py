@@ -12,7 +12,13 @@ from sim.autopilot.commander import Commander, CommandResult
 from sim.autopilot.config import GimbalSettings, StreamRates
 from sim.autopilot.gimbal import FLAG_PITCH_LOCK, FLAG_ROLL_LOCK, FLAG_YAW_LOCK, Gimbal
 from sim.autopilot.land_detector import LandDetector, LandDetectorInputs
-from sim.autopilot.modes import ModeInputs, NavState, custom_mode, nav_state_from_mode
+from sim.autopilot.modes import (
+    ModeInputs,
+    NavState,
+    base_mode_flags,
+    custom_mode,
+    nav_state_from_mode,
+)
 from sim.autopilot.offboard import (
     OffboardSignal,
     parse_attitude_target,
@@ -375,3 +381,18 @@ def test_stream_scheduler_rates_and_set_message_interval() -> None:
     assert sched.set_interval(285, -1) and sched.rate_hz(285) == 0.0
     assert sched.set_interval(285, 0) and sched.rate_hz(285) == 1.0
     assert not sched.set_interval(9999, 1000)
+
+
+@pytest.mark.parametrize(
+    ("nav_state", "armed", "expected"),
+    [
+        (NavState.AUTO_LOITER, False, 1 | 4 | 8 | 16),
+        (NavState.OFFBOARD, True, 1 | 16 | 128),
+        (NavState.POSCTL, True, 1 | 16 | 64 | 128),
+        (NavState.MANUAL, True, 1 | 16 | 64 | 128),  # a multicopter's Manual is stabilised
+        (NavState.ACRO, True, 1 | 64 | 128),
+        (NavState.TERMINATION, True, 1 | 128),
+    ],
+)
+def test_heartbeat_base_mode_as_px4s_control_mode_flags(nav_state, armed, expected) -> None:
+    assert base_mode_flags(nav_state, armed) == expected

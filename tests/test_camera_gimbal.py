@@ -64,3 +64,14 @@ def test_holds_without_information() -> None:
 def test_direction_angles() -> None:
     assert direction_angles(np.array([0.0, 0.0, 1.0]))[0] == pytest.approx(-math.pi / 2)
     assert direction_angles(np.array([1.0, 1.0, 0.0])) == pytest.approx((0.0, math.pi / 4))
+
+
+def test_a_non_finite_los_holds_the_gimbal() -> None:
+    nan = np.array([math.nan, 1.0, 1.0])
+    for kw in (dict(los_ned_m=nan), dict(tag_in_cam_ned_m=nan)):
+        cmd = pointing_command(-0.5, 0.3, 0.3, 0.1, S, **kw)
+        assert cmd.pitch_rad == -0.5 and cmd.yaw_rad == pytest.approx(0.3, abs=1e-12)
+    los = np.array([0.0, 10.0, 10.0])
+    plain = pointing_command(-0.78, 1.57, 1.57, 1.0, S, los_ned_m=los)
+    bad_lead = pointing_command(-0.78, 1.57, 1.57, 1.0, S, los_ned_m=los, los_rate_ned_m_s=nan)
+    assert (bad_lead.pitch_rad, bad_lead.yaw_rad) == (plain.pitch_rad, plain.yaw_rad)

@@ -50,7 +50,7 @@ def test_geodetic_known_points(
     np.testing.assert_allclose(got, ned, atol=tol)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=200, deadline=None, derandomize=True)
 @given(st.floats(-5000, 5000), st.floats(-5000, 5000), st.floats(-500, 500))
 def test_ned_geodetic_round_trip(n: float, e: float, d: float) -> None:
     p = np.array([n, e, d])
@@ -93,7 +93,7 @@ def test_pitch_down_points_thrust_forward() -> None:
     assert thrust_dir[0] > 0.3
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=300, deadline=None, derandomize=True)
 @given(angles, pitches, angles)
 def test_euler_round_trips(roll: float, pitch: float, yaw: float) -> None:
     R = R_ned_from_body(roll, pitch, yaw)

@@ -1,16 +1,18 @@
 """Load on loopback: two simulated phones (WebSocket over TLS, and UDP), each streaming
-100 Hz IMU + 1 Hz GPS for 60 s from its own process, while a 50 Hz "flight loop" task
-in the endpoint's event loop consumes the queue.
+100 Hz IMU + 1 Hz GPS from its own process, while a 50 Hz "flight loop" task in the
+endpoint's event loop consumes the queue. 20 s in CI; ``ROOFLANDER_PHONE_LOAD_S=60`` gives
+the 60 s run docs/phone-link.md reports.
 
 Asserted: loss under 1 % per phone (counts), the flight loop keeps 50 Hz (counts). The
 handler's p99 time and the loop's lateness are measured on a shared machine and printed
-as one JSON line; the p99 is asserted only generously (the target is 5 ms).
+as one JSON line, not asserted (no absolute wall-clock time is; the target is 5 ms).
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -23,7 +25,7 @@ from app.phone_link.config import PhoneLinkSettings
 from app.phone_link.core import PhoneMeasurement
 from app.phone_link.server import PhoneLinkServer
 
-DURATION_S = 60.0
+DURATION_S = float(os.environ.get("ROOFLANDER_PHONE_LOAD_S", "20"))
 IMU_HZ = 100.0
 FLIGHT_LOOP_HZ = 50.0
 REPO = Path(__file__).resolve().parent.parent
@@ -54,7 +56,7 @@ async def _sender(token: str, target: list[str], agent: str) -> dict[str, object
 
 
 @pytest.mark.slow
-async def test_100hz_imu_and_1hz_gps_for_60s_keep_the_flight_loop_on_time(tmp_path) -> None:
+async def test_100hz_imu_and_1hz_gps_keep_the_flight_loop_on_time(tmp_path) -> None:
     configure_logging("info", json_logs=True)
     settings = PhoneLinkSettings(
         host="127.0.0.1",
@@ -133,4 +135,3 @@ async def test_100hz_imu_and_1hz_gps_for_60s_keep_the_flight_loop_on_time(tmp_pa
     assert core.stats.dropped_queue_full == 0
     assert consumed[0] == core.stats.delivered
     assert loop_rate >= 0.98 * FLIGHT_LOOP_HZ, report
-    assert p99_ms < 25.0, report  # generous on a shared machine; the target is 5 ms

@@ -99,6 +99,7 @@ async def test_websocket_stream_status_and_drone_info(aiohttp_client, tmp_path) 
     phone = PhoneClient(core.token, time.monotonic, time.time)
     async with client.ws_connect("/ws") as ws:
         await ws_pair(ws, phone)
+        t_built = time.monotonic()
         await ws.send_str(
             phone.gps(45.5, -73.6, 3.0, speed_m_s=12.0, fix_epoch_s=time.time() - 0.3)
         )
@@ -106,7 +107,12 @@ async def test_websocket_stream_status_and_drone_info(aiohttp_client, tmp_path) 
         fix = await asyncio.wait_for(queue.get(), 5.0)
         imu = await asyncio.wait_for(queue.get(), 5.0)
         assert isinstance(fix, PhoneGpsFix) and isinstance(imu, PhoneImuSample)
-        assert time.monotonic() - fix.t_s == pytest.approx(0.3, abs=0.1)
+        # The fix was 0.3 s old when the frame was built (in [t_built, t_arrival]); phone
+        # and drone share this clock, so only the sync's uncertainty (its RTT) widens it.
+        session = next(iter(core.sessions.values()))
+        slack = session.clock.uncertainty_s + 1e-3
+        assert fix.t_arrival_s is not None
+        assert t_built - 0.3 - slack <= fix.t_s <= fix.t_arrival_s - 0.3 + slack
         np.testing.assert_allclose(imu.a_ned_m_s2, [0.3, -0.1, 0.05])
         while phone.status is None or phone.status.link.accepted < 4:
             msg = await ws.receive(timeout=5.0)

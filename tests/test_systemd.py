@@ -54,6 +54,8 @@ def test_without_systemd_everything_is_a_no_op(monkeypatch) -> None:
     assert not n.notify("READY=1")
     assert watchdog_interval_s({}) is None
     assert watchdog_interval_s({"WATCHDOG_USEC": "4000000", "WATCHDOG_PID": str(os.getpid())}) == 2
+    for bad in ("abc", "-5", "0", "1.5"):
+        assert watchdog_interval_s({"WATCHDOG_USEC": bad}) is None
 
 
 async def test_watchdog_pings_stop_while_loop_is_stalled(tmp_path: Path) -> None:

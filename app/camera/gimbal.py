@@ -58,18 +58,23 @@ def pointing_command(
     ``tag_in_cam_ned_m``: the detected pad's position relative to the camera, rotated into
     NED (R^N_G p^G), when this frame saw it: the gimbal centres it. Otherwise
     ``los_ned_m`` = p_a - p_m from the filter, with its rate ``los_rate_ned_m_s`` = v_a - v_m
-    for the lead. Without either the gimbal holds. The step towards the target is limited
-    to ``rate_max_rad_s * dt_s`` per axis, pitch to its range, yaw to within
-    ``yaw_rel_max_rad`` of the body's heading.
+    for the lead. Without either (or with a non-finite one) the gimbal holds. The step
+    towards the target is limited to ``rate_max_rad_s * dt_s`` per axis, pitch to its
+    range, yaw to within ``yaw_rel_max_rad`` of the body's heading.
     """
     tracking = tag_in_cam_ned_m is not None
     target = tag_in_cam_ned_m if tracking else los_ned_m
-    if target is None or float(np.linalg.norm(target)) < 1e-6:
-        want_pitch, want_yaw = current_pitch_rad, current_yaw_rad
+    if (
+        target is None
+        or not bool(np.isfinite(target).all())
+        or float(np.linalg.norm(target)) < 1e-6
+    ):
+        want_pitch, want_yaw = current_pitch_rad, current_yaw_rad  # nothing (finite) to aim at
     else:
         aim = np.asarray(target, dtype=float)
-        if settings.los_rate_feedforward and los_rate_ned_m_s is not None:
-            aim = aim + np.asarray(los_rate_ned_m_s, dtype=float) * settings.lead_time_s
+        lead = los_rate_ned_m_s
+        if settings.los_rate_feedforward and lead is not None and np.isfinite(lead).all():
+            aim = aim + np.asarray(lead, dtype=float) * settings.lead_time_s
         want_pitch, want_yaw = direction_angles(aim)
     saturated = False
     # Limits: pitch range, yaw relative to the body.

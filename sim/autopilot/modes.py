@@ -197,13 +197,14 @@ def can_run(nav_state: NavState, inputs: ModeInputs) -> bool:
 
 
 def base_mode_flags(nav_state: NavState, armed: bool) -> int:
-    """HEARTBEAT.base_mode as PX4's HEARTBEAT stream builds it."""
+    """HEARTBEAT.base_mode as PX4's HEARTBEAT stream builds it from the control-mode flags
+    (a multicopter's Manual mode is stabilised, so only Acro and Termination lack 16)."""
     flags = 1  # MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     if armed:
         flags |= 128  # SAFETY_ARMED
     if nav_state in MANUAL_CONTROL_MODES:
         flags |= 64  # MANUAL_INPUT_ENABLED
-    if nav_state not in (NavState.ACRO, NavState.TERMINATION, NavState.MANUAL):
+    if nav_state not in (NavState.ACRO, NavState.TERMINATION):
         flags |= 16  # STABILIZE_ENABLED (attitude control)
     if nav_state in AUTO_MODES:
         flags |= 4 | 8 | 16  # AUTO, GUIDED, STABILIZE

@@ -400,18 +400,16 @@ def gimbal_manager_status(c: TelemetryContext) -> mavlink.MAVLink_message:
     )
 
 
-def gimbal_manager_information(c: TelemetryContext) -> mavlink.MAVLink_message:
+def _gimbal_limits_rad(c: TelemetryContext) -> tuple[float, float, float, float, float, float]:
+    """(roll min, roll max, pitch min, pitch max, yaw min, yaw max) [rad] of the gimbal."""
     s = c.gimbal.s
+    roll, yaw = math.radians(s.roll_limit_deg), math.radians(s.yaw_limit_deg)
+    return -roll, roll, math.radians(s.pitch_min_deg), math.radians(s.pitch_max_deg), -yaw, yaw
+
+
+def gimbal_manager_information(c: TelemetryContext) -> mavlink.MAVLink_message:
     return ENCODER.gimbal_manager_information_encode(
-        _ms(c.t_s),
-        MANAGER_CAP_FLAGS,
-        GIMBAL_DEVICE_ID,
-        -math.radians(s.roll_limit_deg),
-        math.radians(s.roll_limit_deg),
-        math.radians(s.pitch_min_deg),
-        math.radians(s.pitch_max_deg),
-        -math.radians(s.yaw_limit_deg),
-        math.radians(s.yaw_limit_deg),
+        _ms(c.t_s), MANAGER_CAP_FLAGS, GIMBAL_DEVICE_ID, *_gimbal_limits_rad(c)
     )
 
 
@@ -427,12 +425,7 @@ def gimbal_device_information(c: TelemetryContext) -> mavlink.MAVLink_message:
         1,
         GIMBAL_DEVICE_CAP_FLAGS,
         0,
-        -math.radians(s.roll_limit_deg),
-        math.radians(s.roll_limit_deg),
-        math.radians(s.pitch_min_deg),
-        math.radians(s.pitch_max_deg),
-        -math.radians(s.yaw_limit_deg),
-        math.radians(s.yaw_limit_deg),
+        *_gimbal_limits_rad(c),
         GIMBAL_DEVICE_ID,
     )
 
