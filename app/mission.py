@@ -9,8 +9,8 @@ Everything the machine remembers between steps is the frozen :class:`MissionCont
 (state, entry time, retry counters, the stabilisation dwell); guards are pure functions
 of (inputs, context, settings). :data:`TRANSITIONS` is read top to bottom and the first
 row whose source matches and whose guard holds fires; one transition per step. Rows are
-ordered by priority: link loss, disarm, stop request, stalled guidance, lost offboard and
-an unhealthy estimator come before the phase logic.
+ordered by priority: link loss, disarm, stop request, stalled guidance, lost offboard, a
+non-finite estimate and an unhealthy estimator come before the phase logic.
 
 Safety rules the table encodes (each has a test): the descent never starts without a
 recent visual fix; a failed descent climbs back, at most ``max_descent_retries`` times,
@@ -20,6 +20,7 @@ then aborts; every failure path ends in hold, a climb away, or RTL/land handed t
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
@@ -28,7 +29,7 @@ import numpy as np
 
 from app.estimator.state import Estimate
 from app.guidance.config import GuidanceSettings, MissionSettings
-from app.guidance.controller import GuidanceMode, GuidanceOutput
+from app.guidance.controller import GuidanceMode, GuidanceOutput, estimate_is_finite
 from app.measurements import FlightPhase
 
 
@@ -114,7 +115,9 @@ class MissionInputs:
     """Everything the machine looks at, as of ``t_s``. Ages are seconds (None: never).
 
     ``altitude_m`` is the drone's height above its home (up +); the pad-relative fields
-    (from :meth:`with_guidance`) are None while there is no estimate.
+    (from :meth:`with_guidance`) are None while there is no estimate, and None with
+    ``estimate_valid`` False when the estimate is not finite. ``cut_gate_open`` is
+    guidance's cut gate (the motors are cut only while it is True).
     """
 
     t_s: float
@@ -134,27 +137,49 @@ class MissionInputs:
     stop_requested: bool = False
     start_requested: bool = False
     preflight_ok: bool = False
+    estimate_valid: bool = True
+    cut_gate_open: bool = True
+
+    def _with_relative(
+        self, height_m: float, distance_m: float, error_m: float, speed_m_s: float
+    ) -> MissionInputs:
+        values = (height_m, distance_m, error_m, speed_m_s)
+        if not all(math.isfinite(v) for v in values):
+            return dataclasses.replace(
+                self,
+                height_above_pad_m=None,
+                distance_to_pad_m=None,
+                horizontal_error_m=None,
+                rel_speed_m_s=None,
+                estimate_valid=False,
+            )
+        return dataclasses.replace(
+            self,
+            height_above_pad_m=height_m,
+            distance_to_pad_m=distance_m,
+            horizontal_error_m=error_m,
+            rel_speed_m_s=speed_m_s,
+        )
 
     def with_estimate(self, est: Estimate) -> MissionInputs:
         """A copy with the pad-relative fields computed from a filter estimate."""
+        if not estimate_is_finite(est):
+            return self._with_relative(math.nan, math.nan, math.nan, math.nan)
         u, u_dot = est.p_rel_ned_m, est.v_rel_ned_m_s
-        return dataclasses.replace(
-            self,
-            height_above_pad_m=float(u[2]),
-            distance_to_pad_m=float(np.linalg.norm(u)),
-            horizontal_error_m=float(np.hypot(u[0], u[1])),
-            rel_speed_m_s=float(np.hypot(u_dot[0], u_dot[1])),
+        return self._with_relative(
+            float(u[2]),
+            float(np.linalg.norm(u)),
+            float(np.hypot(u[0], u[1])),
+            float(np.hypot(u_dot[0], u_dot[1])),
         )
 
     def with_guidance(self, out: GuidanceOutput) -> MissionInputs:
         """A copy with the pad-relative fields taken from a guidance tick."""
-        return dataclasses.replace(
-            self,
-            height_above_pad_m=out.height_above_pad_m,
-            distance_to_pad_m=out.distance_m,
-            horizontal_error_m=out.horizontal_error_m,
-            rel_speed_m_s=out.rel_speed_h_m_s,
+        i = self._with_relative(
+            out.height_above_pad_m, out.distance_m, out.horizontal_error_m, out.rel_speed_h_m_s
         )
+        i = dataclasses.replace(i, cut_gate_open=out.cut_gate_open)
+        return i if out.estimate_valid else dataclasses.replace(i, estimate_valid=False)
 
 
 @dataclass(frozen=True, slots=True)
@@ -220,6 +245,11 @@ def offboard_lost(s: Situation) -> bool:
         return False
     t0 = s.c.offboard_requested_t_s
     return t0 is None or s.i.t_s - t0 > s.m.offboard_start_timeout_s
+
+
+def estimate_invalid(s: Situation) -> bool:
+    """The estimate is not finite: nothing of ours can be flown, PX4's own EKF can."""
+    return not s.i.estimate_valid
 
 
 def estimator_unhealthy(s: Situation) -> bool:
@@ -353,12 +383,16 @@ def stabilised(s: Situation) -> bool:
 
 
 def descent_unsafe(s: Situation) -> bool:
-    """During descent: tag lost too long, error or relative speed too large, no height,
-    or at cut height but too far off the pad's centre to cut."""
+    """During descent: tag lost too long, error or relative speed too large, no (finite)
+    height, or at cut height but too far off the pad's centre to cut."""
     i = s.i
     if i.horizontal_error_m is None or i.rel_speed_m_s is None or i.height_above_pad_m is None:
         return True
-    tag_stale = i.tag_age_s is None or i.tag_age_s > s.m.descent_tag_timeout_s
+    if not all(
+        math.isfinite(v) for v in (i.horizontal_error_m, i.rel_speed_m_s, i.height_above_pad_m)
+    ):
+        return True  # a NaN compares False with every threshold: never read it as safe
+    tag_stale = i.tag_age_s is None or not i.tag_age_s <= s.m.descent_tag_timeout_s
     off_centre_at_cut = (
         i.height_above_pad_m <= s.g.cut_height_m and i.horizontal_error_m > s.m.cut_max_error_m
     )
@@ -381,9 +415,18 @@ def descent_unsafe_no_retry_left(s: Situation) -> bool:
 
 
 def at_cut_height(s: Situation) -> bool:
-    """At or below ``cut_height_m`` above the pad with the error under ``cut_max_error_m``."""
-    h, e = s.i.height_above_pad_m, s.i.horizontal_error_m
-    return h is not None and e is not None and h <= s.g.cut_height_m and e <= s.m.cut_max_error_m
+    """At or below ``cut_height_m`` above the pad with the error under ``cut_max_error_m``,
+    a tag fix younger than ``cut_gate_tag_age_s`` and guidance's cut gate open."""
+    h, e, age = s.i.height_above_pad_m, s.i.horizontal_error_m, s.i.tag_age_s
+    return (
+        h is not None
+        and e is not None
+        and age is not None
+        and h <= s.g.cut_height_m
+        and e <= s.m.cut_max_error_m
+        and age <= s.g.cut_gate_tag_age_s
+        and s.i.cut_gate_open
+    )
 
 
 def back_at_tracking_height(s: Situation) -> bool:
@@ -463,6 +506,7 @@ TRANSITIONS: tuple[Transition, ...] = (
     ),
     T(_OFFBOARD_FLYING, guidance_stalled, S.HOLD, "guidance loop stalled: hold"),
     T(_OFFBOARD_FLYING, offboard_lost, S.HOLD, "offboard refused or dropped by PX4: hold"),
+    T(_OFFBOARD_FLYING, estimate_invalid, S.HOLD, "estimate not finite: PX4 holds"),
     T(_TRACKING, estimator_unhealthy, S.ABORT, "estimator inconsistent: climb away"),
     T(_TRACKING, mission_timeout, S.ABORT, "mission took too long: climb away"),
     # --- preflight and take-off ---
@@ -616,31 +660,21 @@ class MissionMachine:
         ctx = dataclasses.replace(self.context, stable_since_t_s=stable_since)
         sit = Situation(inputs, ctx, self.settings, self.guidance)
         previous = ctx.state
-        for tr in self.transitions:
-            if previous in tr.sources and tr.guard(sit):
-                ctx = self._enter(ctx, tr, inputs)
-                self.context = ctx
-                return MissionStep(
-                    t_s=inputs.t_s,
-                    state=ctx.state,
-                    previous=previous,
-                    actions=tr.actions + ON_ENTER.get(tr.target, ()),
-                    reason=tr.reason,
-                    transition=tr,
-                    guidance_mode=GUIDANCE_MODE.get(ctx.state),
-                    flight_phase=estimator_phase(ctx.state),
-                    context=ctx,
-                )
+        fired = next(
+            (tr for tr in self.transitions if previous in tr.sources and tr.guard(sit)), None
+        )
+        if fired is not None:
+            ctx = self._enter(ctx, fired, inputs)
         self.context = ctx
         return MissionStep(
             t_s=inputs.t_s,
-            state=previous,
+            state=ctx.state,
             previous=previous,
-            actions=(),
-            reason="",
-            transition=None,
-            guidance_mode=GUIDANCE_MODE.get(previous),
-            flight_phase=estimator_phase(previous),
+            actions=() if fired is None else fired.actions + ON_ENTER.get(fired.target, ()),
+            reason="" if fired is None else fired.reason,
+            transition=fired,
+            guidance_mode=GUIDANCE_MODE.get(ctx.state),
+            flight_phase=estimator_phase(ctx.state),
             context=ctx,
         )
 

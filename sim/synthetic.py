@@ -65,6 +65,8 @@ class DriveConfig:
     gps_h_accuracy_m: float = 3.0
     gps_v_accuracy_m: float = 5.0
     gps_bias_ned_m: tuple[float, float, float] | None = None  # None: drawn from the prior
+    # (and then, with the bias states, the pad's altitude about the origin is drawn from
+    # its prior init_sigma_pad_down_m too, so that the filter's model is true)
     gps_alt_datum_offset_m: float = 0.0  # phone altitude minus PX4 altitude (truth)
     gps_bias_walk: bool = True
     with_noise: bool = True
@@ -124,6 +126,9 @@ def make_drive(cfg: DriveConfig, settings: EstimatorSettings, seed: int) -> Driv
         if i > 0:
             st = car.step(dt)
         p_a[i], v_a[i], a_a[i] = st.p_ned_m, st.v_ned_m_s, st.a_ned_m_s2
+    if cfg.gps_bias_ned_m is None and settings.gps_bias_states:
+        # its own stream, so the rest of the drive is the same for a given seed
+        p_a[:, 2] += np.random.default_rng((seed, 1)).normal(0.0, settings.init_sigma_pad_down_m)
     T = cfg.converge_to_s - cfg.converge_from_s
     f, df, ddf = _smoothstep(np.asarray((t - cfg.converge_from_s) / T, dtype=np.float64))
     d0, d1 = np.array(cfg.start_offset_ned_m), np.array(cfg.end_offset_ned_m)

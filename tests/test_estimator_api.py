@@ -104,3 +104,41 @@ def test_core_imports_no_asyncio_socket_clock_or_sim() -> None:
                 names = [node.module]
             for n in names:
                 assert n.split(".")[0] not in banned, f"{f.name} imports {n}"
+
+
+@pytest.mark.parametrize(("alt_m", "v_acc_m"), [(None, None), (30.0, None), (30.0, 8.0)])
+def test_phone_link_fixes_without_altitude_are_fused_horizontally(alt_m, v_acc_m) -> None:
+    """A browser may give no altitude (or no altitude accuracy): the phone link then sends
+    a huge vertical accuracy, which must drop only the down component, not the fix."""
+    from app.phone_link.config import PhoneLinkSettings
+    from app.phone_link.core import PhoneLinkCore, Transport
+    from app.phone_link.protocol import PhoneClient
+
+    now = [100.0]
+    got: list[object] = []
+
+    def sink(m: object) -> bool:
+        got.append(m)
+        return True
+
+    token = "pairing-token-for-the-test"
+    core = PhoneLinkCore(PhoneLinkSettings(), sink, clock=lambda: now[0], token=token)
+    phone = PhoneClient(token, mono_s=lambda: now[0] - 50.0)
+    pending = [phone.hello()]
+    while pending:
+        for reply in core.handle_frame(pending.pop(0), Transport.LOCAL, "phone").replies:
+            pending += phone.receive(reply)
+    lat, lon, _ = ned_to_geodetic(np.array([30.0, 4.0, 0.0]), ORIGIN)
+    now[0] += 1.0
+    frame = phone.gps(lat, lon, 4.0, alt_m=alt_m, v_accuracy_m=v_acc_m, t_mono_s=now[0] - 50.3)
+    assert core.handle_frame(frame, Transport.LOCAL, "phone").accepted
+    (fix,) = got
+    assert isinstance(fix, PhoneGpsFix)
+    est = RelativeEstimator(EstimatorSettings(), ORIGIN)
+    est.fuse(InsMeasurement(fix.t_s - 0.1, np.array([0.0, 0.0, -10.0]), Z, Z))
+    status = est.fuse(fix)
+    assert status.fused, status.reason
+    assert est.initialized
+    assert np.allclose(est.estimate().p_a_ned_m[:2], [30.0, 4.0], atol=0.5)
+    measured_down = v_acc_m is not None
+    assert len(status.innovation) == (3 if measured_down else 2)

@@ -12,7 +12,7 @@ from app.cli import cli
 
 
 def test_bench_record_agrees_with_filterpy() -> None:
-    pytest.importorskip("filterpy")
+    # filterpy is a dev dependency: a missing one fails here rather than skipping in CI
     from sim.bench_estimator import run_bench
 
     r = run_bench(steps=400, repeats=1)
@@ -23,7 +23,6 @@ def test_bench_record_agrees_with_filterpy() -> None:
 
 
 def test_cli_prints_one_json_line() -> None:
-    pytest.importorskip("filterpy")
     res = CliRunner().invoke(
         cli, ["bench", "estimator", "--json", "--steps", "300", "--repeats", "1"]
     )

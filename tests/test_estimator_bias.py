@@ -70,3 +70,24 @@ def test_the_paper_filter_is_pulled_or_refuses_the_gps() -> None:
     assert pull[t >= 30.0].max() > 1.0
     refused = run.estimator.counters.rejected[(MeasurementKind.PHONE_GPS, Reason.INNOVATION_GATE)]
     assert refused >= 5
+
+
+@pytest.mark.parametrize("datum_m", [-32.0, 32.0])
+def test_a_phone_altitude_datum_goes_into_the_bias_not_the_pad(datum_m: float) -> None:
+    """A browser's ellipsoidal altitude is tens of metres off PX4's AMSL (-32 m near
+    Montreal). On GPS alone that offset must go into the bias state, not into the pad's
+    altitude: guidance flies its heights above the estimated pad, and a pad estimated
+    30 m below the road takes the drone down 30 m before any tag is seen. The pull of the
+    datum on the pad's altitude (same seed, with and without it) stays a small fraction of
+    it; the pad's altitude error is the prior's (``init_sigma_pad_down_m``), and said."""
+    base = dataclasses.replace(CFG, camera=False, gps_bias_ned_m=(0.0, 0.0, 0.0))
+    off = dataclasses.replace(base, gps_alt_datum_offset_m=datum_m)
+    a = run_drive(make_drive(base, OURS, 3), OURS)
+    d = make_drive(off, OURS, 3)
+    b = run_drive(d, OURS)
+    pull = b.x[:, P_A][:, 2] - a.x[:, P_A][:, 2]
+    assert np.abs(pull).max() < 0.1 * abs(datum_m), np.abs(pull).max()
+    err_down = b.x[:, P_A][:, 2] - d.p_a[b.index, 2]
+    sigma_down = np.sqrt(b.P[:, P_A, P_A][:, 2, 2])
+    assert sigma_down[-1] <= 1.2 * OURS.init_sigma_pad_down_m
+    assert np.all(np.abs(err_down) <= 3.0 * sigma_down)

@@ -131,7 +131,8 @@ def test_block_filter_equals_dense_joseph_reference(k: int) -> None:
 
 
 def test_block_filter_equals_filterpy_on_the_paper_model() -> None:
-    filterpy = pytest.importorskip("filterpy.kalman")
+    import filterpy.kalman as filterpy  # a dev dependency: fail, never skip, without it
+
     rng = np.random.default_rng(3)
     k, T = 6, 0.01
     P0 = np.tile(np.diag([1.0, 0.5, 0.2, 4.0, 1.0, 0.3]), (3, 1, 1))
@@ -170,7 +171,8 @@ def test_gate_refuses_without_changing_the_state() -> None:
 
 
 def test_chi2_against_scipy() -> None:
-    stats = pytest.importorskip("scipy.stats")
+    import scipy.stats as stats  # a dev dependency: fail, never skip, without it
+
     for dof in (1, 2, 3, 5, 9, 150):
         for p in (0.025, 0.5, 0.95, 0.975, 0.9973, 1 - 5.7e-7):
             assert chi2_quantile(p, dof) == pytest.approx(stats.chi2.ppf(p, dof), rel=1e-8)

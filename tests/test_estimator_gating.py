@@ -188,7 +188,7 @@ floats = st.one_of(
 vec = st.lists(floats, min_size=3, max_size=3).map(np.array)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=300, deadline=None, derandomize=True)
 @given(
     kind=st.sampled_from(["ins", "gps", "imu", "tag"]),
     t=st.floats(0.0, 1.0),

@@ -2,7 +2,8 @@
 
 Each drive: a car accelerating to 50 km/h on a road with curves and an elevation profile,
 a drone closing from 30 m behind to 2.5 m above the pad, INS 50 Hz, phone GPS 1 Hz (with
-a bias and an unknown altitude datum drawn from the filter's priors), phone IMU 25 Hz and
+a bias and an unknown altitude datum drawn from the filter's priors, as is the pad's
+altitude about the origin), phone IMU 25 Hz and
 the gimbal camera at 30 Hz within 5 m, at the paper's noise. Estimates sampled at 10 Hz.
 """
 
@@ -73,6 +74,6 @@ def test_relative_position_rmse(runs: list[dict[str, np.ndarray]]) -> None:
     rmse_tag = float(np.sqrt((tag**2).sum(axis=1).mean()))
     rmse_gps_h = float(np.sqrt((gps[:, :2] ** 2).sum(axis=1).mean()))
     assert rmse_tag <= 0.10, rmse_tag
-    # On GPS alone the vertical is the phone's altitude datum (prior sigma 50 m, DESIGN.md
-    # "Altitudes"); guidance holds its altitude in approach, so the horizontal is what counts.
+    # On GPS alone the vertical is the pad's altitude prior (init_sigma_pad_down_m, 10 m):
+    # the phone's datum (prior sigma 50 m, DESIGN.md "Altitudes") goes into the bias state.
     assert rmse_gps_h <= 3.0, rmse_gps_h

@@ -278,7 +278,9 @@ def test_track_without_a_tag_fix_stays_above_the_blind_floor() -> None:
     for k in range(800):
         out = c.update(k * DT, rel((0.0, 0.0), h=h), GuidanceMode.TRACK, tag_age_s=None)
         h = out.height_ref_m
-    assert h == pytest.approx(GS.blind_floor_height_m)
+    floor = c.blind_floor_m(rel((0.0, 0.0), h=h))  # sigma-based: 3 + 2 * sqrt(2) here
+    assert floor >= GS.blind_floor_height_m
+    assert h == pytest.approx(floor)
     for k in range(800, 1200):
         out = c.update(k * DT, rel((0.0, 0.0), h=h), GuidanceMode.TRACK, tag_age_s=0.1)
         h = out.height_ref_m
@@ -287,7 +289,7 @@ def test_track_without_a_tag_fix_stays_above_the_blind_floor() -> None:
     for k in range(1200, 1600):
         out = c.update(k * DT, rel((0.0, 0.0), h=h), GuidanceMode.TRACK, tag_age_s=2.0)
         h = out.height_ref_m
-    assert h == pytest.approx(GS.blind_floor_height_m)
+    assert h == pytest.approx(floor)
 
 
 def test_climb_away_coasts_horizontally_and_climbs() -> None:
@@ -377,3 +379,45 @@ def test_a_late_update_integrates_at_most_max_dt() -> None:
 def test_settings_refuse_inconsistent_switch_distances() -> None:
     with pytest.raises(ValueError, match="hysteresis"):
         GuidanceSettings(switch_distance_m=8.0, switch_back_distance_m=6.0)
+
+
+# ----------------------------------------------------------------------------- NaN safety
+@pytest.mark.parametrize("mode", list(GuidanceMode))
+@pytest.mark.parametrize("bad", [0, 2, 4, 11, 14, 17])  # p_m n, p_m d, v_m e, p_a d, ...
+def test_a_nan_estimate_never_becomes_a_command_or_poisons_the_state(mode, bad) -> None:
+    c = ctl()
+    for k in range(50):
+        good = c.update(k * DT, rel((1.0, 0.5), h=3.0, v_pad=(14.0, 0.0)), mode, tag_age_s=0.1)
+    hover = c.hover_thrust
+    e = rel((1.0, 0.5), h=3.0, v_pad=(14.0, 0.0))
+    x = e.x.copy()
+    x[bad] = math.nan
+    for k in range(50, 55):
+        out = c.update(k * DT, Estimate(k * DT, x, e.P), mode, tag_age_s=0.1, yaw_rad=math.nan)
+        sp = out.setpoint
+        assert not out.estimate_valid
+        # Level at the held yaw with the hover thrust: no tilt, no descent command.
+        assert (sp.roll_rad, sp.pitch_rad) == (0.0, 0.0)
+        assert sp.yaw_rad == good.setpoint.yaw_rad
+        assert sp.thrust == pytest.approx(hover)
+        assert math.isnan(out.height_above_pad_m) and math.isnan(out.horizontal_error_m)
+    assert c.hover_thrust == hover  # the refined hover thrust is untouched
+    # The next finite estimate flies as if the NaN ticks had not happened: exactly as a
+    # controller that saw the same finite estimates and no tick in between.
+    ref = ctl()
+    for k in range(50):
+        ref.update(k * DT, rel((1.0, 0.5), h=3.0, v_pad=(14.0, 0.0)), mode, tag_age_s=0.1)
+    t = 55 * DT
+    after = c.update(t, rel((1.0, 0.5), h=3.0, v_pad=(14.0, 0.0)), mode, tag_age_s=0.1)
+    expect = ref.update(t, rel((1.0, 0.5), h=3.0, v_pad=(14.0, 0.0)), mode, tag_age_s=0.1)
+    assert after.estimate_valid
+    assert after.setpoint == expect.setpoint
+    assert c.hover_thrust == ref.hover_thrust
+
+
+def test_a_nan_time_or_vehicle_yaw_is_not_flown() -> None:
+    c = ctl()
+    out = c.update(math.nan, rel((1.0, 0.0)), GuidanceMode.TRACK)
+    assert not out.estimate_valid and out.setpoint.thrust == pytest.approx(AF.hover_thrust)
+    out = c.update(0.0, rel((1.0, 0.0)), GuidanceMode.TRACK, yaw_rad=math.nan)
+    assert out.estimate_valid and out.setpoint.yaw_rad == 0.0

@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from app.airframe import AirframeSettings
+from app.estimator.state import N_PAPER_STATES, Estimate
 from app.guidance.config import GuidanceSettings, MissionSettings
-from app.guidance.controller import GuidanceMode
+from app.guidance.controller import GuidanceController, GuidanceMode
 from app.measurements import FlightPhase
 from app.mission import (
     GUIDANCE_MODE,
@@ -119,6 +123,14 @@ CASES: list[tuple[str, MissionState, dict[str, Any], dict[str, Any], MissionStat
         dict(estimator_healthy=False),
         S.ABORT,
         (Action.CLIMB_AWAY,),
+    ),
+    (
+        "estimate-nan",
+        S.DESCENT,
+        {},
+        dict(estimate_valid=False, height_above_pad_m=None, horizontal_error_m=None),
+        S.HOLD,
+        (Action.HOLD,),
     ),
     (
         "mission-timeout",
@@ -394,6 +406,38 @@ def test_descent_retries_are_bounded_then_abort() -> None:
     assert m.context.descent_retries == MS.max_descent_retries
 
 
+def test_a_nan_estimate_is_never_read_as_a_safe_descent() -> None:
+    # A NaN compares False with every threshold: given directly, it must still climb back.
+    for field in ("height_above_pad_m", "horizontal_error_m", "rel_speed_m_s"):
+        _, step = _run_case(S.DESCENT, {}, {field: math.nan})
+        assert step.state is S.CLIMB_BACK, field
+    _, step = _run_case(S.DESCENT, {}, dict(tag_age_s=math.nan))
+    assert step.state is S.CLIMB_BACK
+    _, step = _run_case(S.LANDING, {}, dict(tag_age_s=math.nan))
+    assert step.state is not S.DESCENT
+
+
+@pytest.mark.parametrize("bad", [2, 9, 11, 14])
+def test_non_finite_estimates_and_guidance_outputs_give_no_pad_relative_values(bad) -> None:
+    x = np.zeros(N_PAPER_STATES)
+    x[2], x[11] = -4.5, -1.5
+    good = x[bad]
+    x[bad] = math.nan
+    est = Estimate(T0, x, np.eye(N_PAPER_STATES))
+    i = inputs().with_estimate(est)
+    assert not i.estimate_valid
+    assert (i.height_above_pad_m, i.horizontal_error_m, i.rel_speed_m_s) == (None, None, None)
+    ctl = GuidanceController(GS, AirframeSettings())
+    out = ctl.update(T0, est, GuidanceMode.DESCEND, tag_age_s=0.1)
+    j = inputs().with_guidance(out)
+    assert not j.estimate_valid and j.height_above_pad_m is None
+    m = machine_in(S.DESCENT)
+    assert m.step(j).state is S.HOLD
+    x[bad] = good
+    k = inputs().with_estimate(Estimate(T0, x, np.eye(N_PAPER_STATES)))
+    assert k.estimate_valid and k.height_above_pad_m == pytest.approx(3.0)
+
+
 def test_link_loss_has_priority_over_everything() -> None:
     _, step = _run_case(
         S.DESCENT, {}, dict(link_ok=False, tag_age_s=None, estimator_healthy=False, armed=False)
@@ -482,6 +526,7 @@ _FIELDS: dict[str, st.SearchStrategy[Any]] = dict(
     stop_requested=st.booleans(),
     start_requested=st.booleans(),
     preflight_ok=st.booleans(),
+    estimate_valid=st.booleans(),
 )
 
 

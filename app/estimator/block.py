@@ -64,10 +64,12 @@ class BlockKalman:
         t_s: float,
         x_axes: FloatArray,
         P_axes: FloatArray,
+        q_w_a_down: float | None = None,
     ) -> None:
         self.k = k
         self.q_w_m = q_w_m
         self.q_w_a = q_w_a
+        self.q_w_a_down = q_w_a if q_w_a_down is None else float(q_w_a_down)
         self.q_b_axes = np.asarray(q_b_axes, dtype=float).reshape(3)
         self.t_s = float(t_s)
         self._n1 = k + 1
@@ -163,7 +165,8 @@ class BlockKalman:
             mt = np.ascontiguousarray(M.reshape(self._L, self._L).T)
             Qa = np.zeros((3, n1, n1))
             for i in range(3):
-                Qa[i, :k, :k] = Q_axis(dt_s, self.q_w_m, self.q_w_a, float(self.q_b_axes[i]), k)
+                q_a = self.q_w_a_down if i == 2 else self.q_w_a
+                Qa[i, :k, :k] = Q_axis(dt_s, self.q_w_m, q_a, float(self.q_b_axes[i]), k)
             hit = (mt, Qa.reshape(3, self._L))
             if len(self._mt_cache) >= _CACHE_MAX:
                 self._mt_cache.clear()

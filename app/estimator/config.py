@@ -15,10 +15,25 @@ class EstimatorSettings(Section):
         100.0, gt=1.0, le=1000.0, description="Prediction rate [Hz] (paper: 100)."
     )
     q_w_drone: float = Field(
-        4.0, gt=0.0, le=1e4, description="PSD of the drone's jerk noise q_w_m [m^2/s^5]."
+        20.0,
+        gt=0.0,
+        le=1e4,
+        description=(
+            "PSD of the drone's jerk noise q_w_m [m^2/s^5] (20: a thrust step of the "
+            "manoeuvring drone must not gate its own INS out; the paper's 4 does)."
+        ),
     )
     q_w_pad: float = Field(
         1.0, gt=0.0, le=1e4, description="PSD of the pad's jerk noise q_w_a [m^2/s^5]."
+    )
+    q_w_pad_down: float = Field(
+        0.05,
+        gt=0.0,
+        le=1e4,
+        description=(
+            "PSD of the pad's vertical jerk noise [m^2/s^5]: a car's vertical motion follows "
+            "the road's grade, much smoother than its horizontal motion."
+        ),
     )
 
     # --- drone INS (paper §3.2) ---
@@ -127,6 +142,16 @@ class EstimatorSettings(Section):
     )
     init_sigma_a_m_s2: float = Field(
         5.0, gt=0.0, le=1e3, description="Prior sigma of unseen accelerations [m/s^2]."
+    )
+    init_sigma_pad_down_m: float = Field(
+        10.0,
+        gt=0.0,
+        le=1e5,
+        description=(
+            "With the bias states: prior sigma of the pad's altitude about the NED origin "
+            "(PX4's, near the take-off point), so that the phone's altitude datum goes into "
+            "the bias, not the pad [m]."
+        ),
     )
 
     # --- innovation gates, resets ---

@@ -241,6 +241,9 @@ class RelativeEstimator:
                 s.gps_bias_h_sigma_m**2,
                 s.gps_bias_v_sigma_m**2,
             ]
+            # The pad starts near the origin's altitude (PX4's, at take-off); its phone's
+            # altitude datum (tens of metres, DESIGN.md "Altitudes") is the bias's to learn.
+            var[2, BLK_P_A] = s.init_sigma_pad_down_m**2
         return var
 
     def _prior_full(self) -> FloatArray:
@@ -253,7 +256,14 @@ class RelativeEstimator:
         for i in range(3):
             P0[i] = np.diag(self._prior_var[i])
         self._core = BlockKalman(
-            self.k, s.q_w_drone, s.q_w_pad, q_b, t_s, np.zeros((3, self.k)), P0
+            self.k,
+            s.q_w_drone,
+            s.q_w_pad,
+            q_b,
+            t_s,
+            np.zeros((3, self.k)),
+            P0,
+            q_w_a_down=s.q_w_pad_down,
         )
         self._base = self._core.snapshot()
 

@@ -101,9 +101,10 @@ def check_phone_gps(m: PhoneGpsFix, s: EstimatorSettings) -> Reason | None:
         return Reason.OUT_OF_RANGE
     if abs(m.alt_m) > s.max_abs_position_m:
         return Reason.OUT_OF_RANGE
-    for acc in (m.h_accuracy_m, m.v_accuracy_m):
-        if not 0.0 < acc <= s.gps_max_accuracy_m:
-            return Reason.OUT_OF_RANGE
+    if not 0.0 < m.h_accuracy_m <= s.gps_max_accuracy_m or not m.v_accuracy_m > 0.0:
+        return Reason.OUT_OF_RANGE
+    # A vertical accuracy beyond gps_max_accuracy_m (a browser that gives no altitude, or
+    # no altitude accuracy) refuses only the vertical component: see phone_gps_observation.
     if m.speed_m_s is not None and not 0.0 <= m.speed_m_s <= s.max_speed_m_s:
         return Reason.OUT_OF_RANGE
     return None

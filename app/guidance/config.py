@@ -104,6 +104,43 @@ class GuidanceSettings(Section):
         le=30.0,
         description="A tag fix older than this (or none) counts as blind for the floor [s].",
     )
+    blind_floor_sigma_k: float = Field(
+        2.0,
+        ge=0.0,
+        le=10.0,
+        description=(
+            "Blind, the floor is also at least tracking_height_m + this x the estimator's "
+            "1-sigma of the relative height (capped at blind_floor_max_m) [-]."
+        ),
+    )
+    blind_floor_max_m: float = Field(
+        6.0,
+        gt=0.5,
+        le=120.0,
+        description=(
+            "The sigma-based blind floor never exceeds this height above the pad: the gimbal "
+            "camera must still find the tag from there [m]."
+        ),
+    )
+    blind_max_vz_m_s: float = Field(
+        0.5,
+        gt=0.05,
+        le=10.0,
+        description=(
+            "TRACK while blind: the vertical speed command is limited to this either way, so a "
+            "wandering estimate of the pad's vertical velocity (phone GPS only) can neither "
+            "dive nor climb the drone away [m/s]."
+        ),
+    )
+    max_descent_correction_m_s: float = Field(
+        0.8,
+        gt=0.05,
+        le=10.0,
+        description=(
+            "In the tracking modes the height error may ask for at most this descent speed "
+            "on top of the reference's (a jump of the pad's estimated height never dives) [m/s]."
+        ),
+    )
     height_slew_rate_m_s: float = Field(
         1.0,
         gt=0.05,
@@ -133,6 +170,57 @@ class GuidanceSettings(Section):
     )
     climb_away_height_m: float = Field(
         8.0, gt=0.5, le=100.0, description="Abort climbs this far above where it began [m]."
+    )
+    cut_gate_height_m: float = Field(
+        0.5,
+        ge=0.0,
+        le=3.0,
+        description=(
+            "Cut gate: below this height above the pad the descent goes on only while the tag "
+            "fix is recent, the drone centred, slow and not too tilted; else it pauses [m]."
+        ),
+    )
+    final_descent_rate_m_s: float = Field(
+        0.35,
+        gt=0.05,
+        le=3.0,
+        description=(
+            "Descent speed below cut_gate_height_m, at most descent_rate_m_s [m/s]. Equal by "
+            "default: slower (0.2, 0.25) left more time tilted and landed fewer at 50 km/h."
+        ),
+    )
+    cut_gate_tag_age_s: float = Field(
+        0.15, gt=0.0, le=5.0, description="Cut gate: the tag fix must be younger than this [s]."
+    )
+    cut_gate_error_m: float = Field(
+        0.1,
+        gt=0.0,
+        le=2.0,
+        description="Cut gate: estimated horizontal error under this [m].",
+    )
+    cut_gate_rel_speed_m_s: float = Field(
+        0.3,
+        gt=0.0,
+        le=5.0,
+        description="Cut gate: estimated horizontal relative speed under this [m/s].",
+    )
+    cut_gate_tilt_min_deg: float = Field(
+        18.5,
+        gt=0.0,
+        le=45.0,
+        description=(
+            "Cut gate: a commanded tilt up to this always passes (the judge's 20 deg less a "
+            "margin; gusts and headwinds need more than the drag tilt of the pad's speed) [deg]."
+        ),
+    )
+    cut_gate_tilt_margin_deg: float = Field(
+        1.0,
+        gt=0.0,
+        le=45.0,
+        description=(
+            "Cut gate: commanded tilt (roll/pitch setpoint) at most this above the steady "
+            "drag tilt atan(k_d v^2 / m g) at the pad's estimated speed [deg]."
+        ),
     )
     cut_height_m: float = Field(
         0.2,

@@ -15,9 +15,9 @@ from enum import StrEnum
 import numpy as np
 
 from app.airframe import AirframeSettings
-from app.estimator.state import Estimate
+from app.estimator.state import N_PAPER_STATES, Estimate
 from app.frames import FloatArray, wrap_pi
-from app.guidance.attitude import attitude_from_accel, thrust_from_accel
+from app.guidance.attitude import G_M_S2, attitude_from_accel, thrust_from_accel
 from app.guidance.config import GuidanceSettings
 from app.guidance.laws import (
     blend_weight,
@@ -73,6 +73,10 @@ class GuidanceOutput:
     Heights are of the drone above the pad (u_z, + when the drone is higher).
     ``a_cmd_ned_m_s2`` is the command as flown (after the tilt limit), horizontal plus the
     vertical command; ``a_req_ned_m_s2`` the horizontal law's request before limits.
+    ``cut_gate_open`` is :meth:`GuidanceController.cut_gate_open` for this tick.
+    ``estimate_valid`` is False when the estimate (or the time) was not finite: the
+    setpoint is then level at the held yaw with the hover thrust, the distances are NaN,
+    and the controller's state is left as it was.
     """
 
     t_s: float
@@ -93,6 +97,13 @@ class GuidanceOutput:
     thrust_saturated: bool
     hover_thrust: float
     integral_m_s: FloatArray
+    estimate_valid: bool = True
+    cut_gate_open: bool = True
+
+
+def estimate_is_finite(est: Estimate) -> bool:
+    """True when every state guidance reads (the paper's 18) is finite."""
+    return bool(np.isfinite(est.x[:N_PAPER_STATES]).all()) and math.isfinite(est.t_s)
 
 
 class GuidanceController:
@@ -180,9 +191,18 @@ class GuidanceController:
 
     # ----------------------------------------------------------------- vertical
     def _vertical_reference(
-        self, mode: GuidanceMode, est: Estimate, dt: float, tag_age_s: float | None
+        self,
+        mode: GuidanceMode,
+        est: Estimate,
+        dt: float,
+        tag_age_s: float | None,
+        gate_open: bool = True,
     ) -> tuple[float, float, float, bool]:
-        """(z_ref, vz_ref, az_feedforward) in NED [m, m/s, m/s^2] and the descent-paused flag."""
+        """(z_ref, vz_ref, az_feedforward) in NED [m, m/s, m/s^2] and the descent-paused flag.
+
+        ``gate_open`` is the cut gate (:meth:`cut_gate_open`): below ``cut_gate_height_m``
+        the descent pauses while it is False.
+        """
         s = self.settings
         p_m, p_a = est.p_m_ned_m, est.p_a_ned_m
         h = float(p_a[2] - p_m[2])
@@ -201,10 +221,14 @@ class GuidanceController:
             elif mode is GuidanceMode.TRACK:
                 target, rate = s.tracking_height_m, s.height_slew_rate_m_s
                 if tag_age_s is None or tag_age_s > s.blind_tag_age_s:
-                    target = max(target, s.blind_floor_height_m)
+                    target = max(target, self.blind_floor_m(est))
             elif mode is GuidanceMode.DESCEND:
                 target, rate = 0.0, s.descent_rate_m_s
-                if tag_age_s is None or tag_age_s > s.descent_pause_tag_age_s:
+                if self._h_ref <= s.cut_gate_height_m:
+                    rate = min(rate, s.final_descent_rate_m_s)
+                tag_old = tag_age_s is None or tag_age_s > s.descent_pause_tag_age_s
+                gate_closed = self._h_ref <= s.cut_gate_height_m and not gate_open
+                if tag_old or gate_closed:
                     paused, rate = True, 0.0
             else:  # CLIMB_BACK
                 target = s.tracking_height_m
@@ -242,6 +266,41 @@ class GuidanceController:
         )
         return self._z_ref, self._z_dot_ref, 0.0, False
 
+    def blind_floor_m(self, est: Estimate) -> float:
+        """Lowest height reference while blind (no recent tag fix): ``blind_floor_height_m``,
+        and ``tracking_height_m + blind_floor_sigma_k * sigma_u_z`` (the estimator's 1-sigma
+        of the relative height, weak while the pad's height comes from phone GPS), capped at
+        ``blind_floor_max_m``."""
+        s = self.settings
+        var_z = float(est.P_rel_ned_m2[2, 2])
+        sigma_z = math.sqrt(var_z) if math.isfinite(var_z) and var_z > 0.0 else 0.0
+        floor = max(s.blind_floor_height_m, s.tracking_height_m + s.blind_floor_sigma_k * sigma_z)
+        return min(floor, max(s.blind_floor_max_m, s.blind_floor_height_m))
+
+    def cut_gate_open(self, est: Estimate, tag_age_s: float | None, tilt_rad: float) -> bool:
+        """The cut gate: a recent tag fix, horizontal error and relative speed small, and the
+        commanded tilt under ``cut_gate_tilt_min_deg`` or at most ``cut_gate_tilt_margin_deg``
+        above the steady drag tilt atan(k_d v^2 / m g) at the pad's speed (the attitude
+        law's drag model). Below
+        ``cut_gate_height_m`` the descent goes on (and the cut is allowed) only while it holds.
+        """
+        s, af = self.settings, self.airframe
+        d_h = float(np.linalg.norm(horizontal(est.p_rel_ned_m)))
+        v_h = float(np.linalg.norm(horizontal(est.v_rel_ned_m_s)))
+        v_pad = float(np.linalg.norm(horizontal(est.v_a_ned_m_s)))
+        drag_tilt = math.atan2(af.drag_kd_kg_per_m * v_pad * v_pad, af.mass_kg * G_M_S2)
+        return (
+            tag_age_s is not None
+            and tag_age_s <= s.cut_gate_tag_age_s
+            and d_h <= s.cut_gate_error_m
+            and v_h <= s.cut_gate_rel_speed_m_s
+            and tilt_rad
+            <= max(
+                math.radians(s.cut_gate_tilt_min_deg),
+                drag_tilt + math.radians(s.cut_gate_tilt_margin_deg),
+            )
+        )
+
     # ----------------------------------------------------------------- yaw
     def _yaw(self, mode: GuidanceMode, est: Estimate, dt: float, yaw_rad: float | None) -> float:
         s = self.settings
@@ -250,7 +309,7 @@ class GuidanceController:
             mode in _TRACKING_MODES and float(np.linalg.norm(v_a_h)) >= s.yaw_follow_min_speed_m_s
         )
         if self._yaw_cmd is None:
-            if yaw_rad is not None:
+            if yaw_rad is not None and math.isfinite(yaw_rad):
                 self._yaw_cmd = wrap_pi(yaw_rad)
             else:
                 self._yaw_cmd = heading_of(v_a_h) if follow else 0.0
@@ -275,7 +334,10 @@ class GuidanceController:
         mode. TRACK stays above ``blind_floor_height_m`` while it exceeds
         ``blind_tag_age_s``; DESCEND pauses while it exceeds ``descent_pause_tag_age_s``.
         ``yaw_rad`` is the vehicle's yaw, used only to initialise the yaw setpoint.
+        A non-finite estimate or time never reaches the setpoint: see :meth:`_invalid`.
         """
+        if not (math.isfinite(t_s) and estimate_is_finite(est)):
+            return self._invalid(t_s, mode, yaw_rad)
         s, af = self.settings, self.airframe
         dt = 0.0 if self._t_last is None else min(max(t_s - self._t_last, 0.0), s.max_dt_s)
         self._t_last = t_s
@@ -317,9 +379,29 @@ class GuidanceController:
         )
 
         # Vertical: PD on the height reference plus feed-forward; hover thrust refined.
-        z_ref, vz_ref, az_ff, paused = self._vertical_reference(mode, est, dt, tag_age_s)
+        tilt_cmd = math.acos(max(-1.0, min(1.0, math.cos(att.roll_rad) * math.cos(att.pitch_rad))))
+        gate = self.cut_gate_open(est, tag_age_s, tilt_cmd)
+        z_ref, vz_ref, az_ff, paused = self._vertical_reference(mode, est, dt, tag_age_s, gate)
         z, vz = float(est.p_m_ned_m[2]), float(est.v_m_ned_m_s[2])
-        a_z = az_ff + s.vz_kp_1_s2 * (z_ref - z) + s.vz_kd_1_s * (vz_ref - vz)
+        # PD written as a velocity loop, kd * (kp/kd * e_z + vz_ref - vz): in the tracking
+        # modes the descent speed the height error asks for is limited, so a jump of the
+        # pad's estimated height (a first tag fix, a GPS step) never turns into a dive.
+        vz_corr = s.vz_kp_1_s2 / s.vz_kd_1_s * (z_ref - z)
+        corr_limited = mode in _TRACKING_MODES and vz_corr > s.max_descent_correction_m_s
+        if corr_limited:
+            vz_corr = s.max_descent_correction_m_s
+        vz_cmd = vz_corr + vz_ref
+        blind = tag_age_s is None or tag_age_s > s.blind_tag_age_s
+        if mode is GuidanceMode.TRACK and blind:
+            # The pad's vertical velocity from phone GPS alone wanders (metres per second):
+            # not followed while blind; the height error moves the drone slowly.
+            vz_cmd = vz_corr - self._h_dot_ref if self._h_ref is not None else vz_corr
+            az_ff = 0.0
+            if abs(vz_cmd) > s.blind_max_vz_m_s:
+                vz_cmd = math.copysign(s.blind_max_vz_m_s, vz_cmd)
+                corr_limited = True
+        a_z = az_ff + s.vz_kd_1_s * (vz_cmd - vz)
+        finite = math.isfinite(a_z)  # (min/max below would turn a NaN into a bound)
         a_z = max(-s.max_vertical_accel_m_s2, min(s.max_vertical_accel_m_s2, a_z))
         raw = thrust_from_accel(
             a_z,
@@ -335,7 +417,12 @@ class GuidanceController:
         # d(hover)/dt = k (z - z_ref): too low (z > z_ref) means too little thrust.
         # Anti-windup: while the thrust is clipped, only a change away from the bound.
         dz = z - z_ref
-        if (
+        if corr_limited:
+            # While the speed command is limited the height error is the reference's jump,
+            # not a thrust bias: refine on the velocity error instead, scaled to the height
+            # error the same bias leaves under the plain PD (K_d / K_p).
+            dz = (vz - vz_cmd) * s.vz_kd_1_s / s.vz_kp_1_s2
+        if math.isfinite(dz) and (
             not self._thrust_saturated
             or (raw > s.thrust_max and dz < 0.0)
             or (raw < s.thrust_min and dz > 0.0)
@@ -343,6 +430,10 @@ class GuidanceController:
             self.hover_thrust += s.hover_thrust_gain_1_m_s * dz * dt
             self.hover_thrust = max(s.hover_thrust_min, min(s.hover_thrust_max, self.hover_thrust))
 
+        if not (finite and all(math.isfinite(v) for v in (att.roll_rad, att.pitch_rad, yaw, raw))):
+            # Finite but absurd inputs overflowed: start again from a level hover.
+            self.reset(yaw_rad=yaw if math.isfinite(yaw) else None)
+            return self._invalid(t_s, mode, yaw_rad)
         h = float(u[2])
         h_ref = float(est.p_a_ned_m[2]) - z_ref
         a_cmd = np.array([float(att.a_h_flown_ned_m_s2[0]), float(att.a_h_flown_ned_m_s2[1]), a_z])
@@ -360,9 +451,43 @@ class GuidanceController:
             height_above_pad_m=h,
             height_ref_m=h_ref,
             descent_paused=paused,
-            at_cut_height=mode is GuidanceMode.DESCEND and h <= s.cut_height_m,
+            at_cut_height=mode is GuidanceMode.DESCEND and h <= s.cut_height_m and gate,
             tilt_limited=att.tilt_limited,
             thrust_saturated=self._thrust_saturated,
             hover_thrust=self.hover_thrust,
             integral_m_s=self._integral.copy(),
+            cut_gate_open=gate,
+        )
+
+    def _invalid(self, t_s: float, mode: GuidanceMode, yaw_rad: float | None) -> GuidanceOutput:
+        """The output for an estimate that cannot be flown: level attitude at the held yaw
+        (else the vehicle's, else north) with the hover thrust; no state is changed, so a
+        NaN never reaches an integrator, a reference or the refined hover thrust."""
+        yaw = self._yaw_cmd
+        if yaw is None or not math.isfinite(yaw):
+            yaw = wrap_pi(yaw_rad) if yaw_rad is not None and math.isfinite(yaw_rad) else 0.0
+        s = self.settings
+        thrust = max(s.thrust_min, min(s.thrust_max, self.hover_thrust))
+        nan = math.nan
+        return GuidanceOutput(
+            t_s=t_s,
+            setpoint=AttitudeSetpoint(t_s, 0.0, 0.0, yaw, thrust),
+            a_cmd_ned_m_s2=np.zeros(3),
+            a_req_ned_m_s2=np.zeros(3),
+            mode=mode,
+            law=Law.COAST,
+            blend=1.0,
+            distance_m=nan,
+            horizontal_error_m=nan,
+            rel_speed_h_m_s=nan,
+            height_above_pad_m=nan,
+            height_ref_m=nan,
+            descent_paused=mode is GuidanceMode.DESCEND,
+            at_cut_height=False,
+            tilt_limited=False,
+            thrust_saturated=False,
+            hover_thrust=self.hover_thrust,
+            integral_m_s=self._integral.copy(),
+            estimate_valid=False,
+            cut_gate_open=False,
         )

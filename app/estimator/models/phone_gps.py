@@ -5,8 +5,10 @@ formula), after removing the expected datum offset gps_alt_offset_m from the pho
 altitude. With bias states the row is p_a + b (b: phone GPS error relative to the drone's
 NED frame, DESIGN.md "Altitudes"), else the paper's p_a. Velocity (U cos psi, U sin psi)
 from speed and heading, dropped below gps_min_speed_m_s (the paper's 2.5 m/s). Sigmas
-from the phone's own accuracies; the velocity's from speed and heading sigmas,
-sigma^2 = sigma_U^2 + U^2 sigma_psi^2 on both axes (a round bound of the true ellipse).
+from the phone's own accuracies (a vertical accuracy beyond gps_max_accuracy_m, as the
+phone link gives for a fix without altitude, leaves the down component unmeasured); the
+velocity's from speed and heading sigmas, sigma^2 = sigma_U^2 + U^2 sigma_psi^2 on both
+axes (a round bound of the true ellipse).
 """
 
 from __future__ import annotations
@@ -46,9 +48,9 @@ def phone_gps_observation(
     """Rows p_a (+ b) and, above the minimum speed, v_a (north and east only)."""
     sh = m.h_accuracy_m * settings.gps_h_sigma_per_accuracy
     sv = m.v_accuracy_m * settings.gps_v_sigma_per_accuracy
-    rows = [
-        Row(H_P_A_BIAS, gps_p_ned_m(m, settings, origin), np.array([sh * sh, sh * sh, sv * sv]))
-    ]
+    # A vertical accuracy worse than gps_max_accuracy_m is no altitude: down not measured.
+    var_d = sv * sv if m.v_accuracy_m <= settings.gps_max_accuracy_m else math.inf
+    rows = [Row(H_P_A_BIAS, gps_p_ned_m(m, settings, origin), np.array([sh * sh, sh * sh, var_d]))]
     if gps_uses_velocity(m, settings):
         U = float(m.speed_m_s)  # type: ignore[arg-type]
         psi = float(m.heading_rad)  # type: ignore[arg-type]
