@@ -415,8 +415,12 @@ def descent_unsafe_no_retry_left(s: Situation) -> bool:
 
 
 def at_cut_height(s: Situation) -> bool:
-    """At or below ``cut_height_m`` above the pad with the error under ``cut_max_error_m``,
-    a tag fix younger than ``cut_gate_tag_age_s`` and guidance's cut gate open."""
+    """At or below ``cut_height_m`` above the pad with the error under ``cut_max_error_m``
+    and a tag fix younger than ``cut_gate_tag_age_s``.
+
+    Guidance's stricter cut gate pauses the descent above this height; once the gear is a
+    few centimetres over the moving pad, cutting within ``cut_max_error_m`` is safer than
+    climbing back (measured: the MAVSDK demo otherwise touched the pad with motors on)."""
     h, e, age = s.i.height_above_pad_m, s.i.horizontal_error_m, s.i.tag_age_s
     return (
         h is not None
@@ -425,7 +429,6 @@ def at_cut_height(s: Situation) -> bool:
         and h <= s.g.cut_height_m
         and e <= s.m.cut_max_error_m
         and age <= s.g.cut_gate_tag_age_s
-        and s.i.cut_gate_open
     )
 
 

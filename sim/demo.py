@@ -91,6 +91,8 @@ class WorldConfig:
     ins_model: str = "truth"
     """PX4's INS: 'truth' (small seeded errors) or 'scenario' (the scenario's INS model with
     the optical-flow velocity corruption over the car, sim/autopilot/world_parts.py)."""
+    pad_tags: tuple[tuple[int, float, float, float], ...] | None = None
+    """The pad's tags (id, size_m, x_m, y_m) as the cameras see them (settings.camera.pad)."""
 
 
 # --------------------------------------------------------------------------- the world
@@ -175,7 +177,10 @@ class DemoWorld:
 
         self.cfg = cfg
         self.clock = clock
-        self.world = World(cfg.scenario, cfg.airframe, cfg.seed)
+        from sim.sensors import PadTagGeometry
+
+        tags = None if cfg.pad_tags is None else tuple(PadTagGeometry(*t) for t in cfg.pad_tags)
+        self.world = World(cfg.scenario, cfg.airframe, cfg.seed, pad_tags=tags)
         self.summary = WorldSummary()
         self._wind = np.zeros(3)
         self._t = 0.0
@@ -593,6 +598,7 @@ async def run_demo(
         log_level,
         settings.vehicle.tasks.nice,
         ins_model,
+        tuple((t.tag_id, t.size_m, t.x_m, t.y_m) for t in settings.camera.pad.tags),
     )
     mp = multiprocessing.get_context("spawn")
     parent, child = mp.Pipe()

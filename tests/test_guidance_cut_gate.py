@@ -135,9 +135,14 @@ def _situation(**kw: object) -> Situation:
     )
 
 
-def test_mission_cuts_only_with_the_gate_open_and_a_recent_tag() -> None:
+def test_mission_cuts_at_cut_height_with_a_recent_tag_and_a_bounded_error() -> None:
+    """At the cut height the gear is centimetres over the pad: within cut_max_error_m the
+    mission cuts even when guidance's stricter gate (which pauses the descent above) is shut."""
     assert at_cut_height(_situation())
-    assert not at_cut_height(_situation(cut_gate_open=False))
+    assert at_cut_height(_situation(cut_gate_open=False))
+    assert not at_cut_height(
+        _situation(horizontal_error_m=MissionSettings().cut_max_error_m + 0.01)
+    )
     assert not at_cut_height(_situation(tag_age_s=GS.cut_gate_tag_age_s + 0.1))
     assert not at_cut_height(_situation(tag_age_s=None))
     assert not at_cut_height(_situation(height_above_pad_m=GS.cut_height_m + 0.05))
