@@ -30,10 +30,10 @@ SettingsOpt = Annotated[
 ]
 
 
-def _settings(profile: str | Path | None) -> Settings:
-    """Load settings or exit with the refusal message (exit code 2)."""
+def _settings(profile: str | Path | None, overrides: dict[str, object] | None = None) -> Settings:
+    """Load settings (with command-line overrides) or exit with the refusal message (2)."""
     try:
-        settings = load_settings(profile)
+        settings = load_settings(profile, overrides=overrides or None)
     except SettingsError as exc:
         typer.echo(f"rooflander: {exc}", err=True)
         raise typer.Exit(2) from None
@@ -195,17 +195,6 @@ def phone_link_cmd(
         raise typer.Exit(1) from None
 
 
-def _flight_settings(profile: str | None, overrides: dict[str, object]) -> Settings:
-    """Settings with command-line overrides, or exit with the refusal message (exit 2)."""
-    try:
-        settings = load_settings(profile, overrides=overrides or None)
-    except SettingsError as exc:
-        typer.echo(f"rooflander: {exc}", err=True)
-        raise typer.Exit(2) from None
-    configure_logging(settings.log.level, settings.log.json_logs)
-    return settings
-
-
 @cli.command("fly")
 def fly_cmd(
     profile: SettingsOpt = None,
@@ -230,7 +219,7 @@ def fly_cmd(
     overrides: dict[str, object] = {}
     if connect is not None:
         overrides["vehicle"] = {"connection_url": connect}
-    settings = _flight_settings(profile, overrides)
+    settings = _settings(profile, overrides)
     try:
         report = asyncio.run(fly(settings, start=not dry_run))
     except FlightError as exc:
