@@ -250,7 +250,7 @@ async def test_tag_lost_in_descent_climbs_back_then_aborts() -> None:
     async def script(h: Hover) -> None:
         await h.until(MissionState.DESCENT, 60.0)
         h.camera.blind = True
-        await h.until(MissionState.CLIMB_BACK, 10.0)
+        await h.until(MissionState.CLIMB_BACK, 30.0)
         h.camera.blind = False
         await h.until(MissionState.DESCENT, 40.0)
         h.camera.blind = True

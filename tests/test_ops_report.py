@@ -189,8 +189,11 @@ def test_the_demo_writes_its_log_and_prints_its_report(
         _check_png(html.parent / f"{name}.png")
     states = [p["state"] for p in s["phases"]]
     assert states[:3] == ["takeoff", "approach", "landing"], states
-    outcome = next(ln for ln in lines if ln.startswith("outcome: "))
-    assert (s["final_state"] == "landed") == outcome.startswith("outcome: LANDED"), outcome
+    # The report's final state is the application's (from the log), which the demo prints
+    # as "flight ended: STATE"; the "outcome:" line is the world's verdict, a different
+    # judge (a gear that touches the pad before the cut is judged by the world alone).
+    ended = [ln for ln in lines if "flight ended: " in ln]
+    assert ended and f"flight ended: {s['final_state']}" in ended[-1], (s["final_state"], ended)
     speeds = [
         math.hypot(*np.asarray(r.payload["x"], dtype=float)[12:14])
         for r in read_flight_log(log)
