@@ -40,17 +40,15 @@ class PhoneSource(Protocol):
 
 
 async def vehicle_telemetry_task(ctx: FlightContext) -> None:
-    """INS from PX4 into the filter; the vehicle status is kept by the link itself."""
+    """INS from PX4 into the filter; the vehicle status is kept by the link itself.
+
+    Measurements are logged once, by the recording estimator that fuses them (with the
+    time each was true and its arrival time), not here.
+    """
 
     def on_ins(m: InsMeasurement) -> None:
         ctx.last_ins = m
         ctx.push(m)
-        ctx.recorder.write(
-            "ins",
-            m.t_s,
-            {"p_ned_m": m.p_ned_m, "v_ned_m_s": m.v_ned_m_s, "a_ned_m_s2": m.a_ned_m_s2},
-            m.t_arrival_s,
-        )
 
     await ctx.vehicle.run_telemetry(on_ins)
 
@@ -62,19 +60,6 @@ async def phone_task(ctx: FlightContext, source: PhoneSource) -> None:
         ctx.last_phone_t_s = ctx.clock()
         if isinstance(m, PhoneGpsFix):
             ctx.last_gps_fix = m
-            ctx.recorder.write(
-                "phone_gps",
-                m.t_s,
-                {
-                    "lat_deg": m.lat_deg,
-                    "lon_deg": m.lon_deg,
-                    "alt_m": m.alt_m,
-                    "h_accuracy_m": m.h_accuracy_m,
-                    "speed_m_s": m.speed_m_s,
-                    "heading_rad": m.heading_rad,
-                },
-                m.t_arrival_s,
-            )
         ctx.push(m)
 
     await source.run(on_measurement)
@@ -92,11 +77,5 @@ async def camera_task(ctx: FlightContext, source: DetectionSource) -> None:
 
     def on_detection(det: TagDetection) -> None:
         ctx.push(det)
-        ctx.recorder.write(
-            "tag",
-            det.t_s,
-            {"camera": det.camera.value, "p_tag_cam_m": det.p_tag_cam_m, "sigma_m": det.sigma_m},
-            det.t_arrival_s,
-        )
 
     await source.run(on_detection, on_frame)
