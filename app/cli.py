@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -39,6 +39,18 @@ def _settings(profile: str | Path | None, overrides: dict[str, object] | None = 
         raise typer.Exit(2) from None
     configure_logging(settings.log.level, settings.log.json_logs)
     return settings
+
+
+def _emit_bench(report: dict[str, Any], as_json: bool) -> None:
+    """A benchmark's report: readable lines on stderr (unless --json), then one JSON line
+    on stdout; exit 1 when our result and the anchor's disagree."""
+    if not as_json:
+        width = max(len(k) for k in report)
+        for key, value in report.items():
+            typer.echo(f"{key:>{width}}: {value}", err=True)
+    typer.echo(json.dumps(report))
+    if not report["agree"]:
+        raise typer.Exit(1)
 
 
 @cli.command("settings")
@@ -91,12 +103,7 @@ def bench_detector_cmd(
 
     settings = _settings(profile)
     report = run_detector_bench(settings.camera, frames, seed)
-    if not as_json:
-        for key, value in report.items():
-            typer.echo(f"{key:>42}: {value}", err=True)
-    typer.echo(json.dumps(report))
-    if not report["agree"]:
-        raise typer.Exit(1)
+    _emit_bench(report, as_json)
 
 
 @cli.command("sim")
@@ -143,12 +150,7 @@ def bench_estimator_cmd(
     except AnchorMissingError as exc:
         typer.echo(f"rooflander bench estimator: {exc}", err=True)
         raise typer.Exit(1) from None
-    if not as_json:
-        for key, value in report.items():
-            typer.echo(f"{key:>22}: {value}", err=True)
-    typer.echo(json.dumps(report))
-    if not report["agree"]:
-        raise typer.Exit(1)
+    _emit_bench(report, as_json)
 
 
 @bench_cli.command("sim")
@@ -162,12 +164,7 @@ def bench_sim_cmd(
 
     _settings(profile or "sim")
     report = run_sim_bench(profile, repeats=repeats)
-    if not as_json:
-        for key, value in report.items():
-            typer.echo(f"{key:>28}: {value}", err=True)
-    typer.echo(json.dumps(report))
-    if not report["agree"]:
-        raise typer.Exit(1)
+    _emit_bench(report, as_json)
 
 
 @cli.command("phone-link")
@@ -471,12 +468,7 @@ def bench_latency_cmd(
     settings = _settings(profile or "sim")
     configure_logging("warning", settings.log.json_logs)
     report = run_latency_bench(settings, seed=seed, speed_kmh=speed_kmh)
-    if not as_json:
-        for key, value in report.items():
-            typer.echo(f"{key:>28}: {value}", err=True)
-    typer.echo(json.dumps(report))
-    if not report["agree"]:
-        raise typer.Exit(1)
+    _emit_bench(report, as_json)
 
 
 @cli.command("replay")

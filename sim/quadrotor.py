@@ -74,7 +74,7 @@ def _rot_log_scalar(
     return k * vx, k * vy, k * vz
 
 
-def _rot_exp_scalar(x: float, y: float, z: float) -> FloatArray:
+def rot_exp_xyz(x: float, y: float, z: float) -> FloatArray:
     """:func:`_rot_exp` of the rotation vector (x, y, z)."""
     th = math.sqrt(x * x + y * y + z * z)
     if th < 1e-12:
@@ -190,7 +190,7 @@ class Quadrotor:
             wy = min(lim, max(-lim, wy * inv_tau))
             wz = min(lim, max(-lim, wz * inv_tau))
             s.omega_body_rad_s = np.array([wx, wy, wz])
-            R = R @ _rot_exp_scalar(wx * dt_s, wy * dt_s, wz * dt_s)
+            R = R @ rot_exp_xyz(wx * dt_s, wy * dt_s, wz * dt_s)
             s.R_ned_from_body = R
             t_target = self._thrust_cmd * self.thrust_max_n
         else:

@@ -19,7 +19,7 @@ from app.frames import FloatArray, euler_from_R_ned_from_body
 from sim.autopilot.config import NavModelSettings
 from sim.autopilot.gimbal import GimbalAttitude
 from sim.autopilot.modes import NavState
-from sim.quadrotor import G_M_S2, Quadrotor, QuadrotorState
+from sim.quadrotor import G_M_S2, Quadrotor, QuadrotorState, rot_exp_xyz
 
 
 @dataclass(slots=True)
@@ -113,19 +113,7 @@ class NavModel(Protocol):
 
 def rotation_exp(w: FloatArray) -> FloatArray:
     """Rodrigues: the rotation matrix of rotation vector ``w`` [rad]."""
-    x, y, z = float(w[0]), float(w[1]), float(w[2])
-    th = math.sqrt(x * x + y * y + z * z)
-    if th < 1e-12:
-        return np.array([[1.0, -z, y], [z, 1.0, -x], [-y, x, 1.0]])
-    kx, ky, kz = x / th, y / th, z / th
-    sn, c1 = math.sin(th), 1.0 - math.cos(th)
-    return np.array(
-        [
-            [1.0 - c1 * (ky * ky + kz * kz), kx * ky * c1 - kz * sn, kx * kz * c1 + ky * sn],
-            [kx * ky * c1 + kz * sn, 1.0 - c1 * (kx * kx + kz * kz), ky * kz * c1 - kx * sn],
-            [kx * kz * c1 - ky * sn, ky * kz * c1 + kx * sn, 1.0 - c1 * (kx * kx + ky * ky)],
-        ]
-    )
+    return rot_exp_xyz(float(w[0]), float(w[1]), float(w[2]))
 
 
 class TruthNavModel:
