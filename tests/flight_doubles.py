@@ -271,3 +271,29 @@ class TruthBottomCamera:
             on_detection(
                 TagDetection(t, CameraId.BOTTOM, p_cam, R_nc, sigma_m=self.sigma_m, t_arrival_s=t)
             )
+
+
+async def until_mission_state(
+    app: Any, events: list[Any], state: Any, timeout_s: float, poll_s: float = 0.02
+) -> None:
+    """Wait until the mission is in ``state`` or has passed through it since the call.
+
+    A poll of the current state alone misses a state that lasts less than one poll (on a
+    loaded machine, approach can last 20 ms), so the phase events are read as well.
+    """
+    loop = asyncio.get_running_loop()
+    t0_s = loop.time()
+    n0 = len(events)
+
+    def reached() -> bool:
+        if app.machine.state is state:
+            return True
+        return any(
+            e.kind == "phase" and str(e.data.get("state")) == state.value for e in events[n0:]
+        )
+
+    while not reached():
+        if loop.time() - t0_s > timeout_s:
+            went = [str(e.data.get("state")) for e in events if e.kind == "phase"]
+            raise AssertionError(f"never reached {state}: now {app.machine.state}, went {went}")
+        await asyncio.sleep(poll_s)

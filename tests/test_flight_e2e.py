@@ -32,7 +32,7 @@ from app.mission import MissionState
 from app.tasks.context import FlightEvent
 from sim.autopilot import NavState, SitlRunner
 from tests.autopilot_harness import running_sitl, sitl_settings
-from tests.flight_doubles import PadTruth, TruthBottomCamera, TruthPhone
+from tests.flight_doubles import PadTruth, TruthBottomCamera, TruthPhone, until_mission_state
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
@@ -99,10 +99,7 @@ class Hover:
         return [str(e.data.get("state")) for e in self.events if e.kind == "phase"]
 
     async def until(self, state: MissionState, timeout_s: float = 40.0) -> None:
-        t0 = time.monotonic()
-        while self.app.machine.state is not state:
-            assert time.monotonic() - t0 < timeout_s, (state, self.states())
-            await asyncio.sleep(0.05)
+        await until_mission_state(self.app, self.events, state, timeout_s, poll_s=0.05)
 
     def nav_state(self) -> NavState:
         return self.sitl.snapshot().nav_state

@@ -27,6 +27,7 @@ from tests.flight_doubles import (
     ScriptedPhone,
     TruthEstimator,
     quick_settings,
+    until_mission_state,
 )
 
 
@@ -44,13 +45,7 @@ class Rig:
         return [str(e.data.get("state")) for e in self.events if e.kind == "phase"]
 
     async def until_state(self, state: MissionState, timeout_s: float) -> None:
-        t0 = time.monotonic()
-        while self.app.machine.state is not state:
-            if time.monotonic() - t0 > timeout_s:
-                raise AssertionError(
-                    f"never reached {state}: now {self.app.machine.state}, went {self.states()}"
-                )
-            await asyncio.sleep(0.02)
+        await until_mission_state(self.app, self.events, state, timeout_s)
 
 
 def rig(
