@@ -263,6 +263,15 @@ def demo_cmd(
             "scenario's INS with the optical-flow velocity corruption over the car).",
         ),
     ] = "truth",
+    cameras: Annotated[
+        str,
+        typer.Option(
+            "--cameras",
+            help="'rendered': both cameras' images rendered from the world's truth and the "
+            "app's real capture and tag detection on them; 'geometric': the world's camera "
+            "models deliver detections (no images).",
+        ),
+    ] = "rendered",
     profile: SettingsOpt = None,
 ) -> None:
     """Take off, chase the car and land on its roof: the flight app over MAVSDK against the
@@ -277,6 +286,9 @@ def demo_cmd(
         raise typer.Exit(2)
     if ins not in ("truth", "scenario"):
         typer.echo("rooflander: --ins must be 'truth' or 'scenario'", err=True)
+        raise typer.Exit(2)
+    if cameras not in ("rendered", "geometric"):
+        typer.echo("rooflander: --cameras must be 'rendered' or 'geometric'", err=True)
         raise typer.Exit(2)
     try:
         sc = demo_scenario(scenario, speed_kmh)
@@ -300,7 +312,7 @@ def demo_cmd(
 
     typer.echo(
         f"demo: {sc.name}, car to {sc.car.target_speed_kmh:g} km/h, seed {seed}; "
-        "flight app over MAVSDK <-> bundled autopilot on loopback UDP"
+        f"flight app over MAVSDK <-> bundled autopilot on loopback UDP; {cameras} cameras"
     )
     try:
         result = asyncio.run(
@@ -312,6 +324,7 @@ def demo_cmd(
                 on_event=show,
                 record=settings.flightlog.enabled,
                 ins_model=ins,
+                cameras=cameras,
             )
         )
     except (ValueError, RuntimeError) as exc:
@@ -323,6 +336,17 @@ def demo_cmd(
         + (f"; touchdown {err:.2f} m off-centre" if err is not None else "")
         + (f"; {result.time_to_land_s:.1f} s after start" if result.time_to_land_s else "")
     )
+    cams = result.cameras
+    if cams.get("mode") == "rendered":
+        typer.echo(
+            "cameras: "
+            + "; ".join(
+                f"{c} {cams[c]['frames']} frames, {cams[c]['detections']} detections, "
+                f"{cams[c].get('render_cpu_ms_per_frame', 0):.1f} ms CPU rendering per frame"
+                for c in ("gimbal", "bottom")
+                if c in cams
+            )
+        )
     if result.app.get("log"):
         typer.echo(f"flight log: {result.app['log']}")
         from app.report import write_report

@@ -91,6 +91,35 @@ def R_ned_from_body(roll_rad: float, pitch_rad: float, yaw_rad: float) -> FloatA
     )
 
 
+def tilt_rad_of(R_ned_from_body_: FloatArray) -> float:
+    """Angle between the body z axis and NED down [rad] (0 level, whatever the yaw)."""
+    return math.acos(max(-1.0, min(1.0, float(R_ned_from_body_[2, 2]))))
+
+
+def tilt_to_road_rad(
+    R_ned_from_body_: FloatArray,
+    v_road_ned_m_s: FloatArray | None,
+    min_speed_m_s: float = 2.0,
+) -> float:
+    """Angle between the body z axis and the downward normal of a surface that moves along
+    ``v_road_ned_m_s`` on a grade (a car's roof on a slope) [rad].
+
+    The grade is the surface's climb over its horizontal run, -v_d / |v_h|; below
+    ``min_speed_m_s`` of horizontal speed (or without a velocity) the surface counts as
+    level and this is :func:`tilt_rad_of`.
+    """
+    if v_road_ned_m_s is None:
+        return tilt_rad_of(R_ned_from_body_)
+    vn, ve, vd = (float(x) for x in v_road_ned_m_s)
+    v_h = math.hypot(vn, ve)
+    if not (math.isfinite(v_h) and math.isfinite(vd)) or v_h < min_speed_m_s:
+        return tilt_rad_of(R_ned_from_body_)
+    grade = -vd / v_h
+    n = np.array([grade * vn / v_h, grade * ve / v_h, 1.0]) / math.sqrt(1.0 + grade * grade)
+    cos_t = float(np.asarray(R_ned_from_body_)[:, 2] @ n)
+    return math.acos(max(-1.0, min(1.0, cos_t)))
+
+
 def euler_from_R_ned_from_body(R: FloatArray) -> tuple[float, float, float]:
     """Inverse of :func:`R_ned_from_body`: (roll, pitch, yaw) [rad], pitch in [-pi/2, pi/2]."""
     pitch = -math.asin(max(-1.0, min(1.0, float(R[2, 0]))))
@@ -135,15 +164,12 @@ def euler_from_quat_wxyz(q_wxyz: FloatArray) -> tuple[float, float, float]:
     return euler_from_R_ned_from_body(R_from_quat_wxyz(q_wxyz))
 
 
-R_body_from_bottom_cam: FloatArray = np.array(
-    [
-        [0.0, -1.0, 0.0],
-        [1.0, 0.0, 0.0],
-        [0.0, 0.0, 1.0],
-    ]
-)
-"""Bottom camera C: B turned +90 deg about z_B. Image x = body right, image y = body back,
-optical axis = body down (so the top of the image faces forward)."""
+R_body_from_bottom_cam: FloatArray = np.eye(3)
+"""Bottom camera C, mounted with the image's long side along the direction of flight: image x
+= body forward, image y = body right, optical axis = body down. (The paper turns C 90 deg
+about z_B; at 50 km/h the drone pitches 17.5 deg nose down, which moves the pad that far
+along body x in the image, and a 640 x 480 fisheye keeps the small tag in view lower with
+its 640 px side along that axis: docs/cameras.md.)"""
 
 R_gimbal_from_cam: FloatArray = np.array(
     [

@@ -117,7 +117,8 @@ class MissionInputs:
     ``altitude_m`` is the drone's height above its home (up +); the pad-relative fields
     (from :meth:`with_guidance`) are None while there is no estimate, and None with
     ``estimate_valid`` False when the estimate is not finite. ``cut_gate_open`` is
-    guidance's cut gate (the motors are cut only while it is True).
+    guidance's cut gate (the motors are cut only while it is True). ``tilt_rad`` is the
+    vehicle's measured tilt (None: not reported).
     """
 
     t_s: float
@@ -139,6 +140,7 @@ class MissionInputs:
     preflight_ok: bool = False
     estimate_valid: bool = True
     cut_gate_open: bool = True
+    tilt_rad: float | None = None
 
     def _with_relative(
         self, height_m: float, distance_m: float, error_m: float, speed_m_s: float
@@ -414,21 +416,39 @@ def descent_unsafe_no_retry_left(s: Situation) -> bool:
     return descent_unsafe(s) and s.c.descent_retries >= s.m.max_descent_retries
 
 
+def descent_too_long_retry_left(s: Situation) -> bool:
+    """The descent has lasted ``descent_timeout_s`` (the cut gate kept it paused, e.g. the
+    drone too tilted to cut) and a climb-back retry is still allowed."""
+    return s.in_state_s > s.m.descent_timeout_s and s.c.descent_retries < s.m.max_descent_retries
+
+
+def descent_too_long_no_retry_left(s: Situation) -> bool:
+    """The descent has lasted ``descent_timeout_s`` and the retries are used up."""
+    return s.in_state_s > s.m.descent_timeout_s and s.c.descent_retries >= s.m.max_descent_retries
+
+
 def at_cut_height(s: Situation) -> bool:
-    """At or below ``cut_height_m`` above the pad with the error under ``cut_max_error_m``
-    and a tag fix younger than ``cut_gate_tag_age_s``.
+    """At or below ``cut_height_m`` above the pad with the error under ``cut_max_error_m``,
+    a tag fix younger than ``cut_max_tag_age_s`` and the measured tilt (when reported)
+    at most ``cut_max_tilt_deg``.
 
     Guidance's stricter cut gate pauses the descent above this height; once the gear is a
     few centimetres over the moving pad, cutting within ``cut_max_error_m`` is safer than
-    climbing back (measured: the MAVSDK demo otherwise touched the pad with motors on)."""
-    h, e, age = s.i.height_above_pad_m, s.i.horizontal_error_m, s.i.tag_age_s
+    climbing back (measured: the MAVSDK demo otherwise touched the pad with motors on).
+    The tilt is checked here as well because the attitude freezes when the motors stop:
+    the gear meets the roof at the tilt of the cut; at or below ``touch_height_m`` the gear
+    is on the roof already and the motors are cut whatever the tilt. The kill is sent
+    ``cut_lead_s`` of descent before the cut height, for the tick and the kill's latency."""
+    h, e, age, tilt = s.i.height_above_pad_m, s.i.horizontal_error_m, s.i.tag_age_s, s.i.tilt_rad
+    if h is None or e is None or age is None:
+        return False
+    h_kill = s.g.cut_height_m + s.g.final_descent_rate_m_s * s.m.cut_lead_s
+    touching = h <= s.m.touch_height_m
     return (
-        h is not None
-        and e is not None
-        and age is not None
-        and h <= s.g.cut_height_m
+        h <= h_kill
         and e <= s.m.cut_max_error_m
-        and age <= s.g.cut_gate_tag_age_s
+        and age <= s.m.cut_max_tag_age_s
+        and (touching or tilt is None or tilt <= math.radians(s.g.cut_max_tilt_deg))
     )
 
 
@@ -594,6 +614,19 @@ TRANSITIONS: tuple[Transition, ...] = (
         at_cut_height,
         S.TOUCHDOWN,
         "at cut height over the pad: cut the motors",
+    ),
+    T(
+        _from(S.DESCENT),
+        descent_too_long_retry_left,
+        S.CLIMB_BACK,
+        "descent took too long (the cut gate stayed shut): climb back and retry",
+        counts=Counter.DESCENT_RETRY,
+    ),
+    T(
+        _from(S.DESCENT),
+        descent_too_long_no_retry_left,
+        S.ABORT,
+        "descent took too long again, retries used up: climb away",
     ),
     T(
         _from(S.CLIMB_BACK),

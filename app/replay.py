@@ -366,6 +366,7 @@ class _Replayer:
             GuidanceMode(payload["mode_in"]),
             decode_optional(payload.get("tag_age_s")),
             decode_optional(payload.get("yaw_in_rad")),
+            decode_optional(payload.get("measured_tilt_in_rad")),
         )
         g.updates += 1
         sp = out.setpoint

@@ -1,15 +1,22 @@
 """``rooflander demo``: the flight application against the bundled simulator, over real UDP.
 
-Two processes on one machine:
+Two processes on one machine (three with rendered cameras):
 
 * the **world process** runs the PX4-like autopilot (sim/autopilot, MAVLink on loopback)
   with the scenario's world under it: road, car and pad, wind, the contact judge
   (sim/pad.py), the car's phone (sim/phone.py, the phone link's real wire format to the
-  application's endpoint, or the plain UDP feed) and the geometric cameras (the scenario's
-  camera models seeing through the autopilot's gimbal, delivered as the documented camera
-  feed of app/tasks/feeds.py);
+  application's endpoint, or the plain UDP feed) and, for the cameras, either the truth
+  the renderer needs (``cameras="rendered"``, the default of ``rooflander demo``: drone
+  pose, gimbal attitude and pad pose at 125 Hz, one UDP datagram each, stamped on
+  ``time.monotonic``, which both processes share) or geometric detections
+  (``cameras="geometric"``: the scenario's camera models seeing through the autopilot's
+  gimbal, delivered as the documented camera feed of app/tasks/feeds.py);
 * this process runs the **same** :class:`app.flight.FlightApp` that ``rooflander fly``
   runs, connected through MAVSDK (``udpin://127.0.0.1:PORT``) like to PX4 SITL.
+  With rendered cameras it runs the app's own capture and detection
+  (:class:`app.tasks.camera.CameraPipelineSource`) on frames that a third process, the
+  cameras' stand-in, renders from the world's truth (sim/demo_cameras.py); the cameras'
+  orientations come from the vehicle's MAVSDK telemetry, as in flight, never the truth.
 
 The world judges the outcome at first contact of the landing gear (landed / crash), or
 says abort (the mission gave up by its own decision) or timeout; :func:`run_demo` returns
@@ -47,6 +54,7 @@ from app.measurements import (
 )
 from app.mission import MissionState
 from app.tasks.context import FlightEvent
+from sim.demo_cameras import free_udp_port
 from sim.scenario import Scenario, scenario_from_mapping
 
 log = get_logger("demo")
@@ -56,24 +64,22 @@ AFTER_CONTACT_S = 3.0
 """After the gear touches something, the application has this long to finish by itself."""
 
 
-def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that nobody uses right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @dataclass(frozen=True, slots=True)
 class DemoPorts:
-    """Loopback ports of one run: MAVLink API link, camera feed, phone endpoint (UDP)."""
+    """Loopback ports of one run: MAVLink API link, camera feed, phone endpoint, world truth
+    for the renderer (UDP)."""
 
     api: int
     camera: int
     phone: int
+    truth: int = 0
 
     @classmethod
     def free(cls) -> DemoPorts:
-        return cls(free_udp_port(), free_udp_port(), free_udp_port())
+        return cls(free_udp_port(), free_udp_port(), free_udp_port(), free_udp_port())
+
+
+CAMERA_MODES = ("rendered", "geometric")
 
 
 @dataclass(frozen=True)
@@ -93,6 +99,9 @@ class WorldConfig:
     the optical-flow velocity corruption over the car, sim/autopilot/world_parts.py)."""
     pad_tags: tuple[tuple[int, float, float, float], ...] | None = None
     """The pad's tags (id, size_m, x_m, y_m) as the cameras see them (settings.camera.pad)."""
+    cameras: str = "geometric"
+    """'rendered': send the renderer's truth (ports.truth), no geometric detections;
+    'geometric': the scenario's camera models, as detections on the camera feed."""
 
 
 # --------------------------------------------------------------------------- the world
@@ -188,6 +197,8 @@ class DemoWorld:
         self._seq = 0
         self.camera_out = _Out(cfg.ports.camera)
         self.phone_out = _Out(cfg.ports.phone)
+        self.truth_out = _Out(cfg.ports.truth) if cfg.cameras == "rendered" else None
+        self._next_truth_t = 0.0
         self.phone: Any = None
         if cfg.phone_mode == "phone_link":
             from sim.phone import SimPhone
@@ -275,6 +286,11 @@ class DemoWorld:
                 }
         self._sample(t_s, vehicle)
         self._deliver(t_s)
+        if self.truth_out is not None and t_s >= self._next_truth_t - 1e-9:
+            from sim.demo_cameras import TRUTH_RATE_HZ
+
+            self._next_truth_t = t_s + 1.0 / TRUTH_RATE_HZ
+            self._send_truth(vehicle)
         self.summary.t_end_s = t_s
         self._v_before = st.v_ned_m_s.copy()
         if t_s >= self._next_trace_t:
@@ -293,6 +309,25 @@ class DemoWorld:
                     height,
                 ]
             )
+
+    def _send_truth(self, vehicle: Any) -> None:
+        """The renderer's truth now, stamped on this process's monotonic clock (the state
+        stepped to now: the autopilot's telemetry of it leaves in this same pass)."""
+        from sim.demo_cameras import encode_truth
+
+        assert self.truth_out is not None
+        st, cs, g = vehicle.state, self.world.car_state, vehicle.gimbal
+        self.truth_out.send(
+            encode_truth(
+                self.clock(),
+                st.p_ned_m,
+                st.R_ned_from_body,
+                (g.roll_rad, g.pitch_rad, g.yaw_ned_rad),
+                cs.p_ned_m,
+                cs.heading_rad,
+                math.atan(cs.grade),
+            )
+        )
 
     def _ground_hit(self, st: Any) -> Any:
         """The drone's centre stopped by the ground (physics keeps it gear-height above the
@@ -346,6 +381,8 @@ class DemoWorld:
             (sc.bottom_camera, w.bottom_camera, CameraId.BOTTOM),
         )
         for spec, cam, cid in cams:
+            if self.cfg.cameras == "rendered":
+                break  # the application renders and detects from the truth instead
             if not spec.enabled or not cam.due(t):
                 continue
             if cid is CameraId.GIMBAL:
@@ -413,6 +450,8 @@ class DemoWorld:
     def close(self) -> None:
         self.camera_out.close()
         self.phone_out.close()
+        if self.truth_out is not None:
+            self.truth_out.close()
 
 
 def autopilot_settings(cfg: WorldConfig, world: DemoWorld) -> Any:
@@ -430,6 +469,23 @@ def autopilot_settings(cfg: WorldConfig, world: DemoWorld) -> Any:
         start_east_m=e,
         start_yaw_deg=yaw % 360.0,
         nav=NavModelSettings(seed=cfg.seed),
+        **({"api_rates": rendered_camera_rates()} if cfg.cameras == "rendered" else {}),
+    )
+
+
+GIMBAL_ATTITUDE_RATE_HZ = 50.0
+"""GIMBAL_DEVICE_ATTITUDE_STATUS rate with rendered cameras: the app turns each frame's
+detection into NED with the gimbal's reported attitude at the frame's time, which PX4's
+1 Hz default would leave up to a second stale while the gimbal slews (a MAVLink gimbal
+device reports at tens of Hz)."""
+
+
+def rendered_camera_rates() -> Any:
+    """The API link's stream rates with the gimbal's attitude at GIMBAL_ATTITUDE_RATE_HZ."""
+    from sim.autopilot.config import onboard_rates
+
+    return onboard_rates().model_copy(
+        update={"gimbal_device_attitude_status": GIMBAL_ATTITUDE_RATE_HZ}
     )
 
 
@@ -506,6 +562,8 @@ class DemoResult:
     events: list[dict[str, Any]] = field(default_factory=list)
     world: dict[str, Any] = field(default_factory=dict)
     app: dict[str, Any] = field(default_factory=dict)
+    cameras: dict[str, Any] = field(default_factory=dict)
+    """How the cameras ran: mode, and frames / detections per camera."""
     report: FlightReport | None = field(default=None, repr=False)
     """The application's own report (latencies, events); not part of the row."""
     trace: list[list[float]] = field(default_factory=list, repr=False)
@@ -539,15 +597,25 @@ def demo_scenario(name: str, speed_kmh: float | None) -> Scenario:
     return scenario_from_mapping(data, f"{sc.name} with --speed-kmh {speed_kmh:g}")
 
 
-def demo_settings(base: Settings, ports: DemoPorts, phone_mode: str) -> Settings:
-    """The flight settings pointed at this run's loopback ports (nothing else changes)."""
+def demo_settings(
+    base: Settings, ports: DemoPorts, phone_mode: str, cameras: str = "geometric"
+) -> Settings:
+    """The flight settings pointed at this run's loopback ports; with rendered cameras both
+    cameras' sources are the simulator's (nothing else changes)."""
     data = base.model_dump(mode="json")
     data.pop("profile", None)
     v = data["vehicle"]
     v["connection_url"] = f"udpin://127.0.0.1:{ports.api}"
     v["feeds"].update(
-        {"camera_source": "udp", "camera_udp_port": ports.camera, "host": "127.0.0.1"}
+        {
+            "camera_source": "camera" if cameras == "rendered" else "udp",
+            "camera_udp_port": ports.camera,
+            "host": "127.0.0.1",
+        }
     )
+    if cameras == "rendered":
+        for cam in ("gimbal", "bottom"):
+            data["camera"][cam]["source"] = "sim"
     if phone_mode == "phone_link":
         v["feeds"]["phone_source"] = "phone_link"
         data["phone_link"].update(
@@ -577,8 +645,14 @@ async def run_demo(
     install_signal_handlers: bool = True,
     measurement_tap: list[tuple[FlightPhase, Measurement]] | None = None,
     ins_model: str = "truth",
+    cameras: str = "geometric",
 ) -> DemoResult:
-    """Fly one demo: the world process, then the flight app over MAVSDK; the world judges."""
+    """Fly one demo: the world process, then the flight app over MAVSDK; the world judges.
+
+    ``cameras``: 'rendered' (images rendered here from the world's truth, the app's own
+    capture and detection) or 'geometric' (the world's camera models as detections)."""
+    if cameras not in CAMERA_MODES:
+        raise ValueError(f"cameras must be one of {', '.join(CAMERA_MODES)}, not {cameras!r}")
     if scenario.drone.start != "ground":
         raise ValueError(
             f"the demo takes off from the ground; scenario {scenario.name!r} starts in the "
@@ -587,7 +661,7 @@ async def run_demo(
     wall0 = time.monotonic()
     ports = DemoPorts.free()
     token = secrets.token_urlsafe(16) if phone_mode == "phone_link" else None
-    app_settings = demo_settings(settings, ports, phone_mode)
+    app_settings = demo_settings(settings, ports, phone_mode, cameras)
     cfg = WorldConfig(
         scenario,
         settings.airframe,
@@ -599,7 +673,21 @@ async def run_demo(
         settings.vehicle.tasks.nice,
         ins_model,
         tuple((t.tag_id, t.size_m, t.x_m, t.y_m) for t in settings.camera.pad.tags),
+        cameras,
     )
+    demo_cameras: Any = None
+    if cameras == "rendered":
+        from sim.demo_cameras import DemoCameras
+
+        demo_cameras = DemoCameras(
+            app_settings.camera,
+            ports.truth,
+            scenario.car.roof_height_m,
+            seed,
+            nice=settings.vehicle.tasks.nice + 5,
+            log_level=log_level,
+        )
+        demo_cameras.start()  # renders as soon as the world sends its truth
     mp = multiprocessing.get_context("spawn")
     parent, child = mp.Pipe()
     proc = mp.Process(target=world_main, args=(cfg, child), name="rooflander-world", daemon=True)
@@ -623,6 +711,7 @@ async def run_demo(
     world_error: str | None = None
     report: FlightReport | None = None
     recorder = None
+    camera_source: Any = None
     try:
         kind, info = await asyncio.wait_for(inbox.get(), WORLD_READY_TIMEOUT_S)
         if kind != "ready":
@@ -637,8 +726,26 @@ async def run_demo(
             from app.flight import make_recorder
 
             recorder = make_recorder(app_settings, time.strftime("demo-%Y%m%d-%H%M%S"))
+        vehicle: Any = None
+        if demo_cameras is not None:
+            from app.tasks.camera import CameraPipelineSource
+            from app.vehicle.mavsdk_link import MavsdkVehicle
+
+            await asyncio.to_thread(demo_cameras.wait_ready)
+            vehicle = MavsdkVehicle(app_settings.vehicle, time.monotonic)
+            # The orientations the pipeline uses are the vehicle's telemetry, as in flight.
+            camera_source = CameraPipelineSource(
+                app_settings.camera,
+                time.monotonic,
+                vehicle.attitude_at,
+                vehicle.gimbal_attitude_at,
+                estimate=lambda: app.ctx.estimate,
+                source_factory=demo_cameras.factory,
+            )
         app = FlightApp(
             app_settings,
+            vehicle=vehicle,
+            camera_source=camera_source,
             on_event=event,
             phone_token=token,
             recorder=recorder,
@@ -708,8 +815,39 @@ async def run_demo(
             proc.terminate()
             await asyncio.to_thread(proc.join, 2.0)
         parent.close()
+        camera_stats = (
+            await asyncio.to_thread(demo_cameras.stop) if demo_cameras is not None else {}
+        )
     assert report is not None
-    return _result(scenario, seed, report, contact, summary, events, world_error, wall0)
+    result = _result(scenario, seed, report, contact, summary, events, world_error, wall0)
+    if demo_cameras is not None:
+        cams: dict[str, Any] = {
+            "mode": "rendered",
+            "truth_received": camera_stats.get("truth_received", 0),
+        }
+        if demo_cameras.error is not None:
+            cams["error"] = demo_cameras.error
+        for cid, st in getattr(camera_source, "stats", {}).items():
+            shared = demo_cameras.sources[cid.value]
+            cams[cid.value] = {
+                "frames": st.frames,
+                "detections": st.detections,
+                "no_attitude": st.no_attitude,
+                "errors": st.errors,
+                "not_searched": st.skipped,
+                "received": shared.received,
+                "lost": shared.lost,
+                "stale": shared.skipped,
+                **camera_stats.get(cid.value, {}),
+            }
+        result.cameras = cams
+    else:
+        result.cameras = {
+            "mode": "geometric",
+            "frames": int(summary.get("camera_frames", 0)),
+            "detections": int(summary.get("camera_detections", 0)),
+        }
+    return result
 
 
 def _contact_text(v: dict[str, Any]) -> str:
@@ -805,6 +943,7 @@ def default_settings() -> Settings:
 
 
 __all__ = [
+    "CAMERA_MODES",
     "DemoPorts",
     "DemoResult",
     "DemoWorld",

@@ -20,7 +20,7 @@ import numpy as np
 
 from app.config import Settings
 from app.estimator.state import Estimate
-from app.frames import FloatArray, euler_from_R_ned_from_body
+from app.frames import FloatArray, euler_from_R_ned_from_body, tilt_to_road_rad
 from app.guidance.attitude import attitude_from_accel, thrust_from_accel
 from app.guidance.controller import GuidanceController, GuidanceMode, GuidanceOutput
 from app.measurements import (
@@ -346,11 +346,13 @@ def run_trial(
 
         # ---- guidance: a setpoint in offboard, else the stand-in autopilot flies.
         if step % n_gd == 0:
-            yaw_ins = euler_from_R_ned_from_body(world.ins.attitude(world.truth))[2]
+            R_ins = world.ins.attitude(world.truth)
+            yaw_ins = euler_from_R_ned_from_body(R_ins)[2]
+            tilt_ins = tilt_to_road_rad(R_ins, None if e is None else e.v_a_ned_m_s)
             if mode is not None and e is not None and autopilot.mode is _OFFBOARD:
                 if out is None:
                     guidance.reset(yaw_ins)  # a fresh take-over, as START_OFFBOARD does
-                out = guidance.update(t, e, mode, tag_age, yaw_ins)
+                out = guidance.update(t, e, mode, tag_age, yaw_ins, tilt_ins)
                 sp = out.setpoint
                 world.quad.command_euler(sp.roll_rad, sp.pitch_rad, sp.yaw_rad, sp.thrust)
             else:
@@ -377,6 +379,9 @@ def run_trial(
                 offboard_active=autopilot.offboard_active,
                 start_requested=ready,
                 preflight_ok=ready,
+                tilt_rad=tilt_to_road_rad(
+                    world.ins.attitude(world.truth), None if e is None else e.v_a_ned_m_s
+                ),
             )
             if out is not None and mode is not None:
                 inputs = inputs.with_guidance(out)

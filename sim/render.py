@@ -18,8 +18,10 @@ pad's centre), OpenCV camera frames (app.frames).
 
 from __future__ import annotations
 
+import bisect
 import math
 import threading
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -34,7 +36,7 @@ from app.camera.detector import PixelPrediction, RawTag, TagBackend
 from app.camera.gimbal import direction_angles
 from app.camera.model import CameraModel, LensModel, load_calibration
 from app.camera.pad import pad_raster, tag_corners_pad
-from app.camera.pipeline import CameraPipeline, calibration_path
+from app.camera.pipeline import CameraPipeline, _slerp, calibration_path
 from app.frames import (
     FloatArray,
     R_ned_from_body,
@@ -44,6 +46,8 @@ from app.frames import (
 from app.measurements import CameraId, TagDetection
 
 Image = NDArray[np.uint8]
+Image32 = NDArray[Any]
+"""A float32 image (OpenCV's results are typed loosely)."""
 
 
 def R_ned_from_pad(heading_rad: float) -> FloatArray:
@@ -258,6 +262,18 @@ def pixel_rays(model: CameraModel) -> tuple[NDArray[np.float32], NDArray[np.floa
     return rays.astype(np.float32), np.sqrt(dx * dy).astype(np.float32)
 
 
+def motion_blur_kernel(motion_px: tuple[float, float]) -> NDArray[np.float32]:
+    """Normalised kernel of a linear motion of (dx, dy) pixels during the exposure."""
+    length = math.hypot(motion_px[0], motion_px[1])
+    k = int(math.ceil(length)) * 2 + 1
+    kernel = np.zeros((k, k), np.float32)
+    c = k // 2
+    steps = max(2, int(math.ceil(length * 2)))
+    for s in np.linspace(-0.5, 0.5, steps):
+        kernel[round(c + s * motion_px[1]), round(c + s * motion_px[0])] += 1.0
+    return np.asarray(kernel / kernel.sum(), dtype=np.float32)
+
+
 class CameraRenderer:
     """Renders one calibrated camera's view of a :class:`Scene`."""
 
@@ -365,14 +381,7 @@ class CameraRenderer:
         mb = options.motion_blur_px
         length = math.hypot(mb[0], mb[1])
         if length >= 0.5:
-            k = int(math.ceil(length)) * 2 + 1
-            kernel = np.zeros((k, k), np.float32)
-            c = k // 2
-            steps = max(2, int(math.ceil(length * 2)))
-            for s in np.linspace(-0.5, 0.5, steps):
-                kernel[round(c + s * mb[1]), round(c + s * mb[0])] += 1.0
-            kernel /= kernel.sum()
-            level = cv2.filter2D(level, -1, kernel, borderType=cv2.BORDER_REPLICATE)
+            level = cv2.filter2D(level, -1, motion_blur_kernel(mb), borderType=cv2.BORDER_REPLICATE)
         if options.read_noise > 0 or options.shot_noise > 0:
             var = options.read_noise**2 + options.shot_noise**2 * np.maximum(level, 0.0)
             r0 = int(rng.integers(0, m.height + 1))
@@ -408,6 +417,363 @@ class CameraRenderer:
             if np.all(inside):
                 out[tag.tag_id] = px
         return out
+
+
+def _bbox(mask: NDArray[Any]) -> tuple[int, int, int, int] | None:
+    """(row0, row1, col0, col1) of the non-zero pixels of ``mask``, or None."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return None
+    cols = np.flatnonzero(mask.any(axis=0))
+    return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+
+
+def _level_affine(level: int) -> NDArray[np.float64]:
+    """3x3 map from level-0 texel coordinates (col, row, 1) to mip ``level``'s (centre-aligned)."""
+    s = 0.5**level
+    return np.array([[s, 0.0, 0.5 * s - 0.5], [0.0, s, 0.5 * s - 0.5], [0.0, 0.0, 1.0]])
+
+
+ROOF_LEVELS = 3
+"""Most mip levels the fast renderer blends on the roof per frame (those the pad needs)."""
+ROAD_LEVELS = 2
+"""Mip levels the fast renderer uses for the road per frame."""
+
+
+class FastCameraRenderer(CameraRenderer):
+    """:class:`CameraRenderer`'s image model at real-time cost (the demo's cameras).
+
+    The roof, the car's lower body and the road are planes: where a pixel's ray meets one is
+    a projective function of the ray's normalised coordinates (x/z, y/z), so one 3x3 map per
+    frame, applied by ``cv2.perspectiveTransform`` to the precomputed coordinates of the
+    pixels (they carry the lens model, pinhole with distortion or fisheye), gives the hit
+    points on every plane; texture coordinates are affine in them (``cv2.transform``).
+    Lookups are whole ``cv2.remap`` calls, one per mip level over the bounding box of the
+    pixels that use it, instead of per-pixel gathers.
+
+    The road, the car's lower body and the sky (background) are rendered at half resolution
+    and upsampled; the roof with the pad at full resolution in its bounding box, with the
+    reference's per-pixel trilinear level of detail over the levels the pad needs (at most
+    :data:`ROOF_LEVELS`; other pixels are clamped to them). Lighting, optics and
+    motion blur, vignetting, shot and read noise follow the reference's formulas (the noise
+    level looked up per grey level).
+    """
+
+    def __init__(self, model: CameraModel, scene: Scene) -> None:
+        super().__init__(model, scene)
+        h, w = model.height, model.width
+        rays = np.stack([self._rx, self._ry, self._rz], axis=-1).reshape(h, w, 3)
+        self._full = _PixelGrid.of(rays, self._ang.reshape(h, w))
+        hh, hw = (h + 1) // 2, (w + 1) // 2
+        rays_h, ang_h = pixel_rays(model.scaled(hw, hh))
+        self._half = _PixelGrid.of(rays_h, ang_h)
+        # The noise buffer in its four flips, so that a flipped window is a plain view.
+        self._noise_flips = {
+            (fr, fc): np.ascontiguousarray(self._noise[:: 1 - 2 * fr, :: 1 - 2 * fc])
+            for fr in (0, 1)
+            for fc in (0, 1)
+        }
+        self._gain_cache: dict[tuple[float, float], Image32] = {}
+
+    def _gain_map(self, gain: float, vignetting: float) -> Image32:
+        """255 * gain * (1 - vignetting * r^2 / 2) per pixel."""
+        key = (gain, vignetting)
+        v = self._gain_cache.get(key)
+        if v is None:
+            v = np.asarray(255.0 * gain * (1.0 - vignetting * self._vignette_r2), np.float32)
+            if len(self._gain_cache) > 64:
+                self._gain_cache.clear()
+            self._gain_cache[key] = v
+        return v
+
+    def render(
+        self,
+        camera: CameraPose,
+        pad: PadPose,
+        options: RenderOptions,
+        rng: np.random.Generator,
+    ) -> Image:
+        """A uint8 mono image of the scene from ``camera`` with ``pad`` where it is."""
+        sc = self.scene
+        m = self.model
+        R_np = np.asarray(pad.R_ned_from_pad, dtype=np.float64)
+        R_pc = R_np.T @ np.asarray(camera.R_ned_from_cam, dtype=np.float64)
+        o = R_np.T @ (np.asarray(camera.p_ned_m, dtype=np.float64) - np.asarray(pad.p_ned_m))
+        # Background at half resolution: sky, road, the car's lower body.
+        g = self._half
+        u2, w = g.directions(R_pc)
+        down = (w > 1e-6).view(np.uint8)
+        back: Image32 = np.full(w.shape, options.sky_level / 255.0, np.float32)
+        h_road = sc.roof_height_m - o[2]
+        if options.with_road and h_road > 0:
+            back = cv2.copyTo(self._road(u2, w, o, h_road, pad), down, back)
+        h_body = sc.body_drop_m - o[2]
+        if h_body > 0:
+            half = (sc.body_length_m / 2, sc.body_width_m / 2)
+            mask = _plane_mask(u2, down, o, h_body, *half)
+            box = _bbox(mask)
+            if box is not None:
+                r0, r1, c0, c1 = box
+                x = o[0] + h_body * u2[r0:r1, c0:c1, 0]
+                val = (0.9 * (0.12 + 0.02 * np.cos(x * 3.0))).astype(np.float32)
+                back[r0:r1, c0:c1] = cv2.copyTo(val, mask[r0:r1, c0:c1], back[r0:r1, c0:c1])
+        rad = cv2.resize(back, (m.width, m.height), interpolation=cv2.INTER_LINEAR)
+        # The roof and the pad at full resolution, where the half-resolution pass found it.
+        h_roof = -o[2]
+        if h_roof > 0:
+            rl, rw = sc.roof_length_m / 2, sc.roof_width_m / 2
+            box = _bbox(_plane_mask(u2, down, o, h_roof, rl, rw))
+            if box is not None:
+                r0, r1, c0, c1 = box
+                self._roof(
+                    rad,
+                    (max(2 * r0 - 2, 0), min(2 * r1 + 2, m.height)),
+                    (max(2 * c0 - 2, 0), min(2 * c1 + 2, m.width)),
+                    R_pc,
+                    o,
+                    h_roof,
+                    options,
+                )
+        return self._finish(rad, options, rng)
+
+    def _roof(
+        self,
+        rad: Image32,
+        rows: tuple[int, int],
+        cols: tuple[int, int],
+        R_pc: FloatArray,
+        o: FloatArray,
+        h: float,
+        options: RenderOptions,
+    ) -> None:
+        """The roof and pad in ``rad[rows, cols]``: per-pixel trilinear mip-mapping, as the
+        reference renderer (over the levels the pad needs)."""
+        sc = self.scene
+        (r0, r1), (c0, c1) = rows, cols
+        ub, w = self._full.directions(R_pc, (r0, r1, c0, c1))
+        down = (w > 1e-6).view(np.uint8)
+        mb = _plane_mask(ub, down, o, h, sc.roof_length_m / 2, sc.roof_width_m / 2)
+        if not mb.any():
+            return
+        res = sc.tex_m_per_px
+        # Texel (col, row) = ((y + W/2) / res - 0.5, (L/2 - x) / res - 0.5), x = o + h u.
+        A = np.array(
+            [
+                [0.0, h / res, (o[1] + sc.roof_width_m / 2) / res - 0.5],
+                [-h / res, 0.0, (sc.roof_length_m / 2 - o[0]) / res - 0.5],
+                [0.0, 0.0, 1.0],
+            ]
+        )
+        levels = sc.roof_levels
+        top = len(levels) - 1
+        lod = self._full.lod(w, h / res, (r0, r1, c0, c1))
+        np.clip(lod, 0.0, float(top), out=lod)
+        # The levels the pad's pixels need (its tags are what must not alias), at most
+        # ROOF_LEVELS of them from the finest; the roof paint around (smooth mottling) and
+        # any pad pixel beyond are clamped to them.
+        half = sc.layout.size_m / 2
+        on_pad = _plane_mask(ub, down, o, h, half, half)
+        finest, coarsest, _, _ = cv2.minMaxLoc(lod, on_pad if on_pad.any() else mb)
+        lo = int(math.floor(finest))
+        hi = max(lo, min(int(math.ceil(coarsest)), lo + ROOF_LEVELS - 1, top))
+        acc = self._sample_level(levels, lo, A, ub)
+        prev = acc
+        for level in range(lo + 1, hi + 1):
+            # Trilinear: piecewise linear in the level of detail between the levels.
+            f = lod - np.float32(level - 1)
+            np.clip(f, 0.0, 1.0, out=f)
+            v = self._sample_level(levels, level, A, ub)
+            diff = v - prev
+            cv2.accumulateProduct(diff, f, acc)
+            prev = v
+        # Uneven light across the pad: 1 + gradient * clip((cos a x + sin a y) / size, -1, 1).
+        ca, sa = math.cos(options.light_direction_rad), math.sin(options.light_direction_rad)
+        k = options.light_gradient * h / max(sc.layout.size_m, 1e-3)
+        gain = options.light_gradient * (ca * o[0] + sa * o[1]) / max(sc.layout.size_m, 1e-3)
+        g: Image32 = cv2.transform(ub, np.array([[ca * k, sa * k, 1.0 + gain]]))
+        amp = abs(options.light_gradient)
+        np.clip(g, 1.0 - amp, 1.0 + amp, out=g)
+        acc *= g.reshape(acc.shape)
+        rad[r0:r1, c0:c1] = cv2.copyTo(acc, mb, rad[r0:r1, c0:c1])
+
+    @staticmethod
+    def _sample_level(
+        levels: list[NDArray[np.float32]], level: int, A: FloatArray, u2: Image32
+    ) -> Image32:
+        """Bilinear lookup of mip ``level`` at the texels ``A (u, 1)`` of each pixel."""
+        coords = cv2.transform(u2, (_level_affine(level) @ A)[:2])
+        return cv2.remap(  # type: ignore[call-overload]
+            levels[level], coords, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
+
+    def _road(self, u2: Image32, w: Image32, o: FloatArray, h: float, pad: PadPose) -> Image32:
+        """The road (half resolution): asphalt fixed to the ground at the nearest mip level
+        (the ROAD_LEVELS consecutive levels most pixels use), and the dashed lane lines
+        either side of the car's lane."""
+        sc = self.scene
+        res = sc.road_m_per_px
+        R_np = np.asarray(pad.R_ned_from_pad, dtype=np.float64)
+        p0 = np.asarray(pad.p_ned_m, dtype=np.float64)
+        # Ground point (north, east) = p0 + R_np (o + h (u, 1)), horizontal part; the tile's
+        # period is removed from the constant in float64 (the texture wraps exactly).
+        c_full = p0[:2] + R_np[:2, :2] @ o[:2] + R_np[:2, 2] * (o[2] + h)
+        period_m = sc.road_tile_px * res
+        c = c_full - np.floor(c_full / period_m) * period_m
+        # Texel (col, row) = (east, north) / res.
+        B = np.array(
+            [
+                [h * R_np[1, 0] / res, h * R_np[1, 1] / res, c[1] / res],
+                [h * R_np[0, 0] / res, h * R_np[0, 1] / res, c[0] / res],
+                [0.0, 0.0, 1.0],
+            ]
+        )
+        levels = sc.road_levels
+        lod = self._half.lod(w, h / res)
+        np.clip(lod, 0.0, len(levels) - 1.0, out=lod)
+        nearest = np.rint(lod).astype(np.uint8)
+        counts = np.bincount(nearest.ravel(), minlength=len(levels))
+        window = np.convolve(counts, np.ones(ROAD_LEVELS, np.int64), mode="valid")
+        lo = int(np.argmax(window))
+        hi = min(lo + ROAD_LEVELS - 1, len(levels) - 1)
+        np.clip(nearest, lo, hi, out=nearest)
+        out = np.zeros(lod.shape, np.float32)
+        for level in range(lo, hi + 1):
+            sel = (nearest == level).view(np.uint8)
+            box = _bbox(sel)
+            if box is None:
+                continue
+            a0, a1, b0, b1 = box
+            coords = _wrap(
+                cv2.transform(u2[a0:a1, b0:b1], (_level_affine(level) @ B)[:2]), levels[level].shape
+            )
+            v = cv2.remap(  # type: ignore[call-overload]
+                levels[level], coords, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP
+            )
+            out[a0:a1, b0:b1] = cv2.copyTo(v, sel[a0:a1, b0:b1], out[a0:a1, b0:b1])
+        # Lane dashes: |right| within 7.5 cm of the lane's half width, 3 m of every 12 m.
+        ch, sh = math.cos(pad.heading_rad), math.sin(pad.heading_rad)
+        along0 = float(c_full[0] * ch + c_full[1] * sh) % 12.0
+        L = np.array(
+            [
+                [0.0, h, o[1]],
+                [
+                    h * (R_np[0, 0] * ch + R_np[1, 0] * sh),
+                    h * (R_np[0, 1] * ch + R_np[1, 1] * sh),
+                    along0,
+                ],
+            ]
+        )
+        y, along = cv2.split(cv2.transform(u2, L))
+        lw, half_w = 0.075, sc.lane_half_width_m
+        side = cv2.bitwise_or(
+            cv2.inRange(y, half_w - lw, half_w + lw),
+            cv2.inRange(y, -half_w - lw, -half_w + lw),
+        )
+        box = _bbox(side)
+        if box is not None:
+            a0, a1, b0, b1 = box
+            al = along[a0:a1, b0:b1]
+            phase = al - np.float32(12.0) * np.floor(al * np.float32(1.0 / 12.0))
+            line = cv2.bitwise_and(side[a0:a1, b0:b1], (phase < 3.0).view(np.uint8))
+            np.putmask(out[a0:a1, b0:b1], line > 0, np.float32(0.75))
+        return out
+
+    def _finish(self, rad: Image32, options: RenderOptions, rng: np.random.Generator) -> Image:
+        """Gain, offset, vignetting, blur, noise: the reference renderer's model."""
+        m = self.model
+        level = rad
+        if options.offset:
+            level += np.float32(options.offset / (255.0 * options.gain))
+        level *= self._gain_map(options.gain, options.vignetting)
+        if options.blur_sigma_px > 0:
+            level = cv2.GaussianBlur(level, (0, 0), options.blur_sigma_px)
+        mb = options.motion_blur_px
+        if math.hypot(mb[0], mb[1]) >= 0.5:
+            level = cv2.filter2D(level, -1, motion_blur_kernel(mb), borderType=cv2.BORDER_REPLICATE)
+        if options.read_noise > 0 or options.shot_noise > 0:
+            r0 = int(rng.integers(0, m.height + 1))
+            c0 = int(rng.integers(0, m.width + 1))
+            fr, fc = (int(f) for f in rng.integers(0, 2, 2))
+            # The window [r0, r0 + h) of the buffer, flipped: a plain window of the flipped copy.
+            hb, wb = self._noise.shape
+            rr = hb - r0 - m.height if fr else r0
+            cc = wb - c0 - m.width if fc else c0
+            noise = self._noise_flips[(fr, fc)][rr : rr + m.height, cc : cc + m.width]
+            # sigma = sqrt(read^2 + shot^2 * level), looked up per (rounded) grey level.
+            grey = np.arange(256, dtype=np.float64)
+            table = np.sqrt(options.read_noise**2 + options.shot_noise**2 * grey)
+            sigma = cv2.LUT(cv2.convertScaleAbs(np.maximum(level, 0.0)), table.astype(np.float32))
+            cv2.accumulateProduct(sigma, noise, level)
+        np.maximum(level, 0.0, out=level)
+        return np.asarray(cv2.convertScaleAbs(level), dtype=np.uint8)
+
+
+@dataclass(frozen=True)
+class _PixelGrid:
+    """Precomputed per-pixel ray data for :class:`FastCameraRenderer`: normalised image
+    coordinates q = (x/z, y/z) (H, W, 2) and their channels, and log2(angle / rz^1.5)."""
+
+    xyn: Image32
+    xn: Image32
+    yn: Image32
+    lg_ang: Image32
+
+    @classmethod
+    def of(cls, rays: Image32, ang: Image32) -> _PixelGrid:
+        rz = np.maximum(rays[..., 2], 1e-3)
+        xn = np.ascontiguousarray(rays[..., 0] / rz, dtype=np.float32)
+        yn = np.ascontiguousarray(rays[..., 1] / rz, dtype=np.float32)
+        xyn = np.ascontiguousarray(np.stack([xn, yn], axis=-1), dtype=np.float32)
+        lg = (np.log2(np.maximum(ang, 1e-9)) - 1.5 * np.log2(rz)).astype(np.float32)
+        return cls(xyn, xn, yn, lg)
+
+    def directions(
+        self, R_pc: FloatArray, box: tuple[int, int, int, int] | None = None
+    ) -> tuple[Image32, Image32]:
+        """u = (dx/dz, dy/dz) of each pixel's ray in the pad frame (H, W, 2), and w with
+        dz = rz * w (w > 0: the ray points down), over the whole grid or ``box``."""
+        r0, r1, c0, c1 = box or (0, self.xn.shape[0], 0, self.xn.shape[1])
+        u2 = cv2.perspectiveTransform(self.xyn[r0:r1, c0:c1], R_pc)
+        w = cv2.addWeighted(
+            self.xn[r0:r1, c0:c1], R_pc[2, 0], self.yn[r0:r1, c0:c1], R_pc[2, 1], R_pc[2, 2]
+        )
+        return u2, w
+
+    def lod(
+        self, w: Image32, h_over_res: float, box: tuple[int, int, int, int] | None = None
+    ) -> Image32:
+        """Level of detail log2(footprint / texel) on a plane h below the camera: the
+        reference's footprint t * angle / sqrt(dz) with t = h / dz, dz = rz * w."""
+        r0, r1, c0, c1 = box or (0, self.xn.shape[0], 0, self.xn.shape[1])
+        lod = np.log2(np.maximum(w, 1e-6))
+        lod *= -1.5
+        lod += self.lg_ang[r0:r1, c0:c1]
+        lod += np.float32(math.log2(h_over_res))
+        return lod
+
+
+def _wrap(coords: Image32, shape: tuple[int, ...]) -> Image32:
+    """Texel coordinates (col, row) brought into one period of a (rows, cols) tiled texture
+    (``cv2.remap``'s wrap border is slow for coordinates far outside the texture)."""
+    if shape[0] != shape[1]:
+        cols, rows = cv2.split(coords)
+        return cv2.merge([_wrap(cols, (shape[1], shape[1])), _wrap(rows, (shape[0], shape[0]))])
+    size = np.float32(shape[0])
+    q = coords * (np.float32(1.0) / size)
+    np.floor(q, out=q)
+    q *= size
+    coords -= q
+    return coords
+
+
+def _plane_mask(
+    u2: Image32, down: NDArray[Any], o: FloatArray, h: float, half_x: float, half_y: float
+) -> NDArray[Any]:
+    """Pixels whose ray meets the plane ``h`` below the camera inside |x| < half_x,
+    |y| < half_y (pad frame), from the ray directions ``u2``."""
+    lo = ((-half_x - o[0]) / h, (-half_y - o[1]) / h)
+    hi = ((half_x - o[0]) / h, (half_y - o[1]) / h)
+    return cv2.bitwise_and(cv2.inRange(u2, lo, hi), down)
 
 
 def pad_in_camera(camera: CameraPose, pad: PadPose) -> FloatArray:
@@ -547,13 +913,19 @@ class WorldTruth:
     pad: PadPose
 
 
+TRUTH_POLL_S = 0.005
+"""How often a real-time rendered camera looks again for truth it had none of."""
+
+
 class RenderedCameraSource:
     """A :class:`app.camera.capture.FrameSource` that renders the simulated world.
 
-    ``truth`` returns the world at a given time; frames come at ``rate_hz`` on ``clock``
-    (the simulator's clock in lockstep, the vehicle's monotonic clock in real time), each
-    stamped with its exposure time. ``read`` waits for the next frame time on an event,
-    which ``close`` sets.
+    ``truth`` returns the world at a given time (or ``None`` when it has none there: in
+    real time the source then waits for it, else it returns no frame); frames come at ``rate_hz`` on
+    ``clock`` (the simulator's clock in lockstep, the vehicle's monotonic clock in real
+    time), each stamped with the time of the truth it shows (its exposure time). ``read``
+    waits for the next frame time on an event, which ``close`` sets. ``rendered`` and
+    ``render_cpu_s`` (thread CPU time spent rendering) say what it cost.
     """
 
     def __init__(
@@ -561,7 +933,7 @@ class RenderedCameraSource:
         camera: CameraId,
         renderer: CameraRenderer,
         settings: CameraSettings,
-        truth: Callable[[float], WorldTruth],
+        truth: Callable[[float], WorldTruth | None],
         clock: Callable[[], float],
         options: RenderOptions | None = None,
         seed: int = 0,
@@ -576,6 +948,8 @@ class RenderedCameraSource:
         self.options = options or RenderOptions()
         self.rng = np.random.default_rng(seed)
         self.realtime = realtime
+        self.rendered = 0
+        self.render_cpu_s = 0.0
         self._next_t: float | None = None
         self._seq = 0
         self._closed = threading.Event()
@@ -596,16 +970,93 @@ class RenderedCameraSource:
         t_exp = self._next_t
         self._next_t = max(t_exp + period, self.clock() - period)
         w = self.truth(t_exp)
+        while w is None and self.realtime:
+            # No truth here yet (the world is late or gone): wait for it as a camera waits
+            # for light; the capture reports the stall meanwhile. ``close`` ends the wait.
+            if self._closed.wait(TRUTH_POLL_S):
+                return None
+            t_exp = self.clock()
+            self._next_t = t_exp + period
+            w = self.truth(t_exp)
+        if w is None:
+            return None
         gimbal, bottom = camera_poses(
             w.p_body_ned_m, w.R_ned_from_body, w.gimbal_euler_rad, self.settings
         )
         pose = gimbal if self.camera is CameraId.GIMBAL else bottom
+        c0 = time.thread_time()
         img = self.renderer.render(pose, w.pad, self.options, self.rng)
+        self.render_cpu_s += time.thread_time() - c0
+        self.rendered += 1
         self._seq += 1
-        return Frame(img, t_exp, self._seq, t_exp + self.src.exposure_latency_s)
+        arrival = self.clock() if self.realtime else w.t_s + self.src.exposure_latency_s
+        return Frame(img, w.t_s, self._seq, arrival)
 
     def close(self) -> None:
         self._closed.set()
+
+
+class TruthBuffer:
+    """Recent :class:`WorldTruth` samples (thread-safe), read at any time inside their span:
+    positions linearly, the body's attitude on SO(3), the gimbal's Euler angles and the
+    pad's heading with their wrap. Past the newest sample, up to ``max_hold_s``, the newest
+    sample is returned with its own time (a frame then shows the newest truth, and is
+    stamped with its time: never an extrapolation)."""
+
+    def __init__(self, span_s: float = 2.0, max_hold_s: float = 0.25) -> None:
+        self.span_s = span_s
+        self.max_hold_s = max_hold_s
+        self._t: list[float] = []
+        self._w: list[WorldTruth] = []
+        self._lock = threading.Lock()
+        self.pushed = 0
+
+    def push(self, w: WorldTruth) -> None:
+        """Add a sample (out-of-order ones are dropped)."""
+        with self._lock:
+            if self._t and w.t_s <= self._t[-1]:
+                return
+            self._t.append(w.t_s)
+            self._w.append(w)
+            self.pushed += 1
+            while self._t[-1] - self._t[0] > self.span_s:
+                del self._t[0]
+                del self._w[0]
+
+    def newest_t(self) -> float | None:
+        with self._lock:
+            return self._t[-1] if self._t else None
+
+    def at(self, t_s: float) -> WorldTruth | None:
+        """The truth at ``t_s`` (or the newest one just after the span), else ``None``."""
+        with self._lock:
+            if not self._t or t_s < self._t[0]:
+                return None
+            i = bisect.bisect_right(self._t, t_s)
+            if i == len(self._t):
+                return self._w[-1] if t_s - self._t[-1] <= self.max_hold_s else None
+            a, b = self._w[i - 1], self._w[i]
+        f = (t_s - a.t_s) / (b.t_s - a.t_s)
+
+        def lerp(x: FloatArray, y: FloatArray) -> FloatArray:
+            return np.asarray(x) + f * (np.asarray(y) - np.asarray(x))
+
+        def angle(x: float, y: float) -> float:
+            return x + f * math.remainder(y - x, 2 * math.pi)
+
+        ga, gb = a.gimbal_euler_rad, b.gimbal_euler_rad
+        heading = angle(a.pad.heading_rad, b.pad.heading_rad)
+        return WorldTruth(
+            t_s,
+            lerp(a.p_body_ned_m, b.p_body_ned_m),
+            _slerp(np.asarray(a.R_ned_from_body), np.asarray(b.R_ned_from_body), f),
+            (angle(ga[0], gb[0]), angle(ga[1], gb[1]), angle(ga[2], gb[2])),
+            PadPose(
+                lerp(a.pad.p_ned_m, b.pad.p_ned_m),
+                _slerp(np.asarray(a.pad.R_ned_from_pad), np.asarray(b.pad.R_ned_from_pad), f),
+                heading,
+            ),
+        )
 
 
 class CameraSimulator:
@@ -723,7 +1174,6 @@ def run_detector_bench(
     say); "ours_no_prediction" tracks from its own detections only. Scores use the large
     tag (id of the pad's first tag); corners are compared with the true projections.
     """
-    import time
 
     import pupil_apriltags
 
@@ -831,3 +1281,46 @@ def run_detector_bench(
     report["frames_anchor_only"] = only_anchor
     report["agree"] = agree
     return report
+
+
+def run_render_bench(settings: CameraSettings, n_frames: int = 60, seed: int = 3) -> dict[str, Any]:
+    """CPU time per frame of the reference and the fast renderer on the same views, one
+    thread: the gimbal camera's approach and descent (8 m to 1 m) and the bottom camera
+    descending from 6 m to 0.15 m over the pad, with the share of one core both cameras
+    take at their settings rates."""
+    cv2.setNumThreads(1)
+    gm, bm = load_models(settings)
+    scene = Scene(settings.pad, seed=seed)
+    rng = np.random.default_rng(seed)
+    gimbal = [(f.camera, f.pad) for f in approach_descent_sequence(n_frames, seed)]
+    bottom = []
+    for i in range(n_frames):
+        s = i / max(n_frames - 1, 1)
+        h = 6.0 * (0.15 / 6.0) ** s
+        off = (0.4 * (1 - s) * math.sin(3 * s), 0.3 * (1 - s) * math.cos(2 * s))
+        bottom.append(bottom_view(h, off, 0.05 * math.sin(7 * s), -0.15, 0.3, 0.3))
+    report: dict[str, Any] = {"bench": "render", "frames": n_frames, "threads": 1}
+    ms: dict[str, float] = {}
+    for cam, model, views in (("gimbal", gm, gimbal), ("bottom", bm, bottom)):
+        for name, cls in (("reference", CameraRenderer), ("fast", FastCameraRenderer)):
+            r = cls(model, scene)
+            r.render(*views[0], RenderOptions(), rng)
+            c0 = time.process_time()
+            for v in views:
+                r.render(*v, RenderOptions(), rng)
+            ms[f"{cam}_{name}"] = 1000.0 * (time.process_time() - c0) / len(views)
+            report[f"{cam}_{name}_ms_per_frame"] = round(ms[f"{cam}_{name}"], 2)
+        report[f"{cam}_ratio"] = round(ms[f"{cam}_reference"] / ms[f"{cam}_fast"], 2)
+    rates = (settings.gimbal.rate_hz, settings.bottom.rate_hz)
+    for name in ("reference", "fast"):
+        core = (ms[f"gimbal_{name}"] * rates[0] + ms[f"bottom_{name}"] * rates[1]) / 1000.0
+        report[f"{name}_core_share_at_rates"] = round(core, 3)
+    return report
+
+
+if __name__ == "__main__":  # python -m sim.render: the renderer benchmark, one JSON line
+    import json
+
+    from app.config import load_settings
+
+    print(json.dumps(run_render_bench(load_settings("sim").camera)))

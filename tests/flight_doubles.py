@@ -10,6 +10,8 @@ known trajectory, so those tests check the tasks and failsafes, not the filter's
 from __future__ import annotations
 
 import asyncio
+import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -51,6 +53,8 @@ class TruthEstimator:
         self.vehicle = vehicle
         self.pad = pad
         self.reject_all = False
+        self.slow_fuse_s = 0.0  # the next phone GPS fusion computes for this long (CPU)
+        self.slow_fuse_done = threading.Event()
         self._t = 0.0
         self._have_ins = False
         self.phase = FlightPhase.APPROACH
@@ -67,6 +71,13 @@ class TruthEstimator:
         if isinstance(m, InsMeasurement):
             self._have_ins = True
         self.fused.append(m)
+        if self.slow_fuse_s > 0.0 and isinstance(m, PhoneGpsFix):
+            # A GPS fix fused a second late replays a second of history: pure Python work
+            # that holds the interpreter (as the real filter's rewind does).
+            t_end, self.slow_fuse_s = time.perf_counter() + self.slow_fuse_s, 0.0
+            while time.perf_counter() < t_end:
+                sum(i * i for i in range(200))
+            self.slow_fuse_done.set()
         if self.reject_all:
             return FusionStatus(kind_of(m), m.t_s, False, Reason.INNOVATION_GATE, test_ratio=9.0)
         return FusionStatus(kind_of(m), m.t_s, True, Reason.FUSED, test_ratio=0.1)

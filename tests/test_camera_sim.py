@@ -20,6 +20,7 @@ from sim.render import (
     PadPose,
     R_ned_from_pad,
     RenderedCameraSource,
+    RenderOptions,
     Scene,
     WorldTruth,
     load_models,
@@ -121,3 +122,55 @@ def test_attitude_buffer_interpolates_on_so3() -> None:
     assert np.allclose(R, R_ned_from_body(0.0, 0.0, 0.1), atol=1e-9)
     assert buf.at(2.0) is None  # too far past the newest sample
     assert np.allclose(buf.at(1.3), R_ned_from_body(0.0, 0.0, 0.4))  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("camera", ["gimbal", "bottom"])
+def test_fast_renderer_draws_the_tags_as_the_reference(camera: str) -> None:
+    """The demo's real-time renderer gives the reference ray caster's image where the tags
+    are (same texture filtering and light), and a close background (the road is drawn at
+    half resolution)."""
+    from sim.render import FastCameraRenderer, bottom_view, gimbal_view
+
+    cam = load_settings().camera
+    gm, bm = load_models(cam)
+    scene = Scene(cam.pad, seed=3)
+    if camera == "gimbal":
+        model = gm
+        views = [
+            gimbal_view(r, e, a, h) for r, e, a, h in ((1.5, 0.9, 0.3, 1.0), (6, 0.5, -1, 2.5))
+        ]
+    else:
+        model = bm
+        views = [bottom_view(h, (0.1, -0.05), 0.05, -0.04, 0.5, -1.0) for h in (0.2, 1.5, 4.0)]
+    ref, fast = CameraRenderer(model, scene), FastCameraRenderer(model, scene)
+    opts = RenderOptions(read_noise=0.0, shot_noise=0.0)
+    for c, p in views:
+        a = ref.render(c, p, opts, np.random.default_rng(0)).astype(float)
+        b = fast.render(c, p, opts, np.random.default_rng(0)).astype(float)
+        corners = np.vstack(list(ref.true_corners(c, p).values()))
+        (x0, y0), (x1, y1) = (
+            np.floor(corners.min(0)).astype(int),
+            np.ceil(corners.max(0)).astype(int),
+        )
+        tags = np.abs(a - b)[y0 : y1 + 1, x0 : x1 + 1]
+        assert tags.mean() < 0.1 and tags.max() <= 8, (tags.mean(), tags.max())
+        assert np.abs(a - b).mean() < 2.5
+        assert b.std() > 5.0  # not a blank image
+
+
+def test_fast_renderer_noise_has_the_reference_statistics() -> None:
+    """Shot and read noise: the same sigma per grey level as the reference renderer."""
+    from sim.render import FastCameraRenderer, gimbal_view
+
+    cam = load_settings().camera
+    gm, _ = load_models(cam)
+    scene = Scene(cam.pad, seed=3)
+    c, p = gimbal_view(3.0, 0.8, 0.4, 0.2)
+    opts = RenderOptions(read_noise=3.0, shot_noise=0.3)
+    clean = RenderOptions(read_noise=0.0, shot_noise=0.0)
+    out = []
+    for r in (CameraRenderer(gm, scene), FastCameraRenderer(gm, scene)):
+        base = r.render(c, p, clean, np.random.default_rng(0)).astype(float)
+        noisy = r.render(c, p, opts, np.random.default_rng(5)).astype(float)
+        out.append(np.std(noisy - base))
+    assert out[1] == pytest.approx(out[0], rel=0.05), out

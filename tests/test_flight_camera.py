@@ -83,3 +83,40 @@ async def test_camera_source_detects_the_pad_in_rendered_frames() -> None:
         np.testing.assert_allclose(d.R_ned_from_cam, rendered.pose.R_ned_from_cam, atol=1e-9)
     # Detection ran off the event loop: frames kept coming while we slept above.
     assert src.stats[CameraId.BOTTOM].frames >= len(dets)
+
+
+def test_lost_cameras_search_within_a_budget() -> None:
+    """Without a track a camera searches at most lost_search_rate_hz frames a second, and
+    none where the filter puts the pad behind it or too small to decode; tracking searches
+    every frame."""
+    from app.camera.detector import PixelPrediction
+
+    s = load_settings("sim")
+    cam = s.camera.model_copy(
+        update={"detector": s.camera.detector.model_copy(update={"lost_search_rate_hz": 10.0})}
+    )
+    src = CameraPipelineSource(cam, time.monotonic, body_attitude_at=lambda t: None)
+
+    class Tracker:
+        tracking = False
+
+        def own_prediction(self, t_s: float) -> object | None:
+            return object() if self.tracking else None
+
+    class Pipe:
+        camera = CameraId.GIMBAL
+        tracker = Tracker()
+
+    pipe = Pipe()
+    big = PixelPrediction(320.0, 180.0, 60.0, 6.0)
+    tiny = PixelPrediction(320.0, 180.0, 3.0, 0.4)
+    frames = [i / 30.0 for i in range(30)]  # one second at 30 Hz
+    searched = [t for t in frames if src._search(pipe, t, big, False)]  # type: ignore[arg-type]
+    assert len(searched) == 10
+    assert all(b - a >= 0.1 - 1e-9 for a, b in zip(searched, searched[1:], strict=False))
+    later = [t + 2.0 for t in frames]
+    assert not any(src._search(pipe, t, tiny, False) for t in later)  # type: ignore[arg-type]
+    assert not any(src._search(pipe, t, big, True) for t in later)  # type: ignore[arg-type]
+    assert src._search(pipe, 5.0, None, False)  # type: ignore[arg-type]  # nothing known
+    pipe.tracker.tracking = True
+    assert all(src._search(pipe, t + 6.0, tiny, True) for t in frames)  # type: ignore[arg-type]

@@ -1,9 +1,10 @@
 """End to end: the flight application through the real MAVSDK over UDP against the bundled
 PX4-like autopilot (sim/autopilot).
 
-* The full landing at 50 km/h is ``rooflander demo``'s code path: the world (car, phone in
-  the phone link's wire format, geometric cameras, contact judge) in its own process, the
-  same FlightApp as ``fly`` here; the world judges the landing.
+* The full landing is ``rooflander demo``'s code path: the world (car, phone in the phone
+  link's wire format, contact judge) in its own process, the cameras rendered from its
+  truth in another, the same FlightApp as ``fly`` here with its real capture and tag
+  detection; the world judges the landing.
 * The failure paths start from a short hover over flat ground with the autopilot in this
   process, a static pad and truth-based phone and camera doubles (tests/flight_doubles.py),
   the real estimator, guidance and mission; each ends in its safe state, checked on the
@@ -40,19 +41,19 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 # ----------------------------------------------------------------------------- landing
 
 
-async def test_demo_lands_on_the_car_at_30_kmh_through_mavsdk() -> None:
-    """The whole mission through MAVSDK, judged landed by the world.
-
-    At 30 km/h: at 50 km/h the demo lands 6 of 10 seeds (the 4 others touch at 20.3-20.8 deg
-    of tilt against the judge's 20 deg; README, "Measured"), which would make a real-time
-    test of it flaky. Making 50 km/h reliable through MAVSDK is open work (issue #5).
+async def test_demo_lands_on_the_car_at_50_kmh_through_mavsdk() -> None:
+    """The whole mission through MAVSDK at 50 km/h, judged landed by the world, with rendered
+    cameras: the app's own capture and AprilTag detection on images rendered from the
+    world's truth (``rooflander demo``'s default; sim/demo_cameras.py). The drone takes off
+    beside the road, approaches from behind the car, descends, and its motors are cut at
+    the cut height (README, "Measured": seeds 0-9 of this flight).
     """
     from sim.demo import demo_scenario, run_demo
 
     settings = load_settings("sim", overrides={"flightlog": {"enabled": False}})
-    sc = demo_scenario("straight-30kmh", 30.0)
+    sc = demo_scenario("straight-50kmh", 50.0)
     result = await asyncio.wait_for(
-        run_demo(settings, sc, seed=0, install_signal_handlers=False), 200.0
+        run_demo(settings, sc, seed=0, install_signal_handlers=False, cameras="rendered"), 200.0
     )
     assert result.outcome == "landed", (result.reason, result.events[-8:])
     assert result.final_state == "landed"
@@ -66,6 +67,11 @@ async def test_demo_lands_on_the_car_at_30_kmh_through_mavsdk() -> None:
     assert result.app["setpoints_sent"] > 500
     assert result.app["fusion_counts"]["phone_gps"][0] > 5  # the phone link delivered
     assert sum(v[0] for k, v in result.app["fusion_counts"].items() if k.startswith("camera")) > 20
+    # Both cameras' frames went through the real detector, and both saw the pad.
+    cams = result.cameras
+    assert cams["mode"] == "rendered", cams
+    for name in ("gimbal", "bottom"):
+        assert cams[name]["rendered"] > 100 and cams[name]["detections"] > 20, cams
 
 
 # ----------------------------------------------------------------------------- failures

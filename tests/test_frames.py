@@ -22,6 +22,8 @@ from app.frames import (
     geodetic_to_ned,
     ned_to_geodetic,
     quat_wxyz_from_euler,
+    tilt_rad_of,
+    tilt_to_road_rad,
     wrap_pi,
 )
 
@@ -116,10 +118,15 @@ def test_zero_quaternion_refused() -> None:
 
 
 def test_bottom_camera_axes() -> None:
-    """C is B turned +90 deg about z_B: x_C = y_B, y_C = -x_B, z_C = z_B."""
-    np.testing.assert_allclose(R_body_from_bottom_cam @ [1, 0, 0], [0, 1, 0])
-    np.testing.assert_allclose(R_body_from_bottom_cam @ [0, 1, 0], [-1, 0, 0])
+    """C has the image's long side along the flight: x_C = x_B, y_C = y_B, z_C = z_B."""
+    np.testing.assert_allclose(R_body_from_bottom_cam @ [1, 0, 0], [1, 0, 0])
+    np.testing.assert_allclose(R_body_from_bottom_cam @ [0, 1, 0], [0, 1, 0])
     np.testing.assert_allclose(R_body_from_bottom_cam @ [0, 0, 1], [0, 0, 1])
+    # Pitched 17.5 deg nose down (50 km/h), a pad straight below lies along +x_C (the
+    # 640 px side), not along the 480 px side.
+    R = R_ned_from_bottom_cam(R_ned_from_body(0, math.radians(-17.5), 0))
+    ray_cam = R.T @ [0, 0, 1]
+    assert abs(ray_cam[0]) > 0.25 and abs(ray_cam[1]) < 1e-9
     # Level drone heading north: the optical axis points down in NED.
     R = R_ned_from_bottom_cam(R_ned_from_body(0, 0, 0))
     np.testing.assert_allclose(R @ [0, 0, 1], [0, 0, 1])
@@ -141,3 +148,23 @@ def test_gimbal_camera_axes() -> None:
 )
 def test_wrap_pi(a: float, w: float) -> None:
     assert wrap_pi(a) == pytest.approx(w)
+
+
+def test_tilt_against_a_road_on_a_grade() -> None:
+    """The roof of a car climbing a 5 % grade northwards: a level drone is atan(0.05) tilted
+    against it, a drone pitched nose up by that much is parallel to it, and pitched nose
+    down by 17.5 deg it is 17.5 deg + atan(0.05) off."""
+    grade = math.atan(0.05)
+    v_up_north = np.array([14.0, 0.0, -0.05 * 14.0])
+    level = R_ned_from_body(0.0, 0.0, 0.3)
+    assert tilt_to_road_rad(level, v_up_north) == pytest.approx(grade, abs=1e-9)
+    assert tilt_to_road_rad(R_ned_from_body(0.0, grade, 0.0), v_up_north) == pytest.approx(
+        0.0, abs=1e-6
+    )
+    nose_down = R_ned_from_body(0.0, math.radians(-17.5), 0.0)
+    assert tilt_to_road_rad(nose_down, v_up_north) == pytest.approx(
+        math.radians(17.5) + grade, abs=1e-9
+    )
+    # Slow, unknown or not finite: the surface counts as level.
+    for v in (None, np.array([0.5, 0.0, -0.5]), np.array([np.nan, 0.0, 0.0])):
+        assert tilt_to_road_rad(nose_down, v) == pytest.approx(tilt_rad_of(nose_down))

@@ -209,7 +209,8 @@ def _hold_altitude_case(mode: GuidanceMode, h: float, n: int, **kw) -> list[Guid
 
 def test_level_hover_on_reference_gives_hover_thrust() -> None:
     c = ctl()
-    out = c.update(0.0, rel((0.0, 0.0), h=3.0), GuidanceMode.TRACK)
+    # With a tag fix: blind, 3 m over this pad is under the altitude floor (a climb).
+    out = c.update(0.0, rel((0.0, 0.0), h=3.0), GuidanceMode.TRACK, tag_age_s=0.0)
     assert out.setpoint.thrust == pytest.approx(AF.hover_thrust, abs=1e-12)
     assert out.setpoint.roll_rad == 0.0
     assert out.setpoint.pitch_rad == pytest.approx(0.0, abs=1e-15)

@@ -250,6 +250,22 @@ CASES: list[tuple[str, MissionState, dict[str, Any], dict[str, Any], MissionStat
         S.CLIMB_BACK,
         (),
     ),
+    (
+        "descent-too-long",
+        S.DESCENT,
+        dict(entered_t_s=T0 - MS.descent_timeout_s - 1.0),
+        dict(height_above_pad_m=0.3, horizontal_error_m=0.05),
+        S.CLIMB_BACK,
+        (),
+    ),
+    (
+        "descent-too-long-retries-used",
+        S.DESCENT,
+        dict(entered_t_s=T0 - MS.descent_timeout_s - 1.0, descent_retries=MS.max_descent_retries),
+        dict(height_above_pad_m=0.3, horizontal_error_m=0.05),
+        S.ABORT,
+        (Action.CLIMB_AWAY,),
+    ),
     ("climbed-back", S.CLIMB_BACK, {}, dict(height_above_pad_m=2.7), S.LANDING, ()),
     (
         "climb-back-timeout",
@@ -404,6 +420,20 @@ def test_descent_retries_are_bounded_then_abort() -> None:
     assert climbs == MS.max_descent_retries
     assert m.state is S.ABORT
     assert m.context.descent_retries == MS.max_descent_retries
+
+
+def test_a_descent_held_paused_too_long_climbs_back_then_aborts() -> None:
+    """The cut gate can keep the descent paused over the pad (too tilted to cut): after
+    descent_timeout_s the mission climbs back, and after the retries it aborts."""
+    m = machine_in(S.DESCENT)
+    hovering = dict(height_above_pad_m=0.3, horizontal_error_m=0.05, tag_age_s=0.05)
+    assert m.step(inputs(T0 + MS.descent_timeout_s - 1.0, **hovering)).state is S.DESCENT
+    step = m.step(inputs(T0 + MS.descent_timeout_s + 0.1, **hovering))
+    assert step.state is S.CLIMB_BACK and "took too long" in step.reason
+    assert m.context.descent_retries == 1
+    m2 = machine_in(S.DESCENT, descent_retries=MS.max_descent_retries)
+    step = m2.step(inputs(T0 + MS.descent_timeout_s + 0.1, **hovering))
+    assert step.state is S.ABORT and "retries used up" in step.reason
 
 
 def test_a_nan_estimate_is_never_read_as_a_safe_descent() -> None:

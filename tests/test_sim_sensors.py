@@ -312,7 +312,8 @@ def test_camera_visibility_rules() -> None:
     assert not seen((0.0, 0.0, 2.0))  # below the roof: behind the tag
     assert not seen((3.0, 0.0, -0.5))  # very oblique
     assert seen((0.25, 0.15, -0.6))  # near the end of the descent, off-centre, fisheye
-    assert not seen((0.6, 0.3, -0.5))  # the big tag runs out of the 480 px image height
+    assert not seen((0.3, 0.6, -0.5))  # across the flight: out of the 480 px image height
+    assert seen((0.6, 0.3, -0.5))  # along the flight the 640 px side still holds it
     assert not seen((0.0, 0.0, -2.0), rpy=(0.0, math.radians(100.0), 0.0))  # looking away
 
 

@@ -148,6 +148,25 @@ class DetectorSettings(Section):
     track_timeout_s: float = Field(
         0.5, gt=0.0, le=10.0, description="Forget the last detection after this long [s]."
     )
+    lost_search_rate_hz: float = Field(
+        10.0,
+        gt=0.0,
+        le=1000.0,
+        description=(
+            "While a camera tracks no tag, search at most this many of its frames a second "
+            "(the flight's camera task; the others are dropped): bounds the CPU a lost "
+            "full-frame search takes [Hz]."
+        ),
+    )
+    min_predicted_cell_px: float = Field(
+        1.0,
+        ge=0.0,
+        le=10.0,
+        description=(
+            "While no tag is tracked, do not search a frame in which the filter's predicted "
+            "tag has a bit cell smaller than this at full resolution (undecodable) [px]."
+        ),
+    )
     corner_sigma_px: float = Field(
         0.35, gt=0.0, le=5.0, description="1-sigma corner noise used for the position sigma."
     )

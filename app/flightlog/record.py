@@ -37,8 +37,10 @@ import dataclasses
 import enum
 import itertools
 import math
+import threading
 import types
 import typing
+from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
@@ -329,7 +331,11 @@ class FlightRecorder:
         self.name = name
         self._seq = itertools.count(1)
         self._t_last = t_s if math.isfinite(t_s) and 0.0 <= t_s <= MAX_LOG_TIME_S else 0.0
-        self._last_estimate: tuple[Estimate, int] | None = None
+        # The estimator's thread and the event loop both record: the timeline and the
+        # estimates' sequence numbers are shared between them.
+        self._lock = threading.Lock()
+        self._call_lock = threading.Lock()
+        self._recent_estimates: deque[tuple[Estimate, int]] = deque(maxlen=32)
         self.write(
             TOPIC_META,
             self._t_last,
@@ -374,15 +380,24 @@ class FlightRecorder:
         """The next call number of the estimator and guidance call sequence."""
         return next(self._seq)
 
+    def record_call(self, write: Callable[[int], None]) -> int:
+        """Number a call and write its record as one step: the estimator's thread and the
+        event loop both record calls, and ``rooflander replay`` needs them in order."""
+        with self._call_lock:
+            seq = next(self._seq)
+            write(seq)
+            return seq
+
     def _timeline(self, t_s: float | None) -> tuple[float, bool]:
         """(time for the log's timeline, whether it is ``t_s`` itself)."""
-        if t_s is not None:
-            t = float(t_s)
-            if math.isfinite(t) and 0.0 <= t <= MAX_LOG_TIME_S:
-                if t > self._t_last:
-                    self._t_last = t
-                return t, True
-        return self._t_last, False
+        with self._lock:
+            if t_s is not None:
+                t = float(t_s)
+                if math.isfinite(t) and 0.0 <= t <= MAX_LOG_TIME_S:
+                    if t > self._t_last:
+                        self._t_last = t
+                    return t, True
+            return self._t_last, False
 
     def write(
         self,
@@ -472,12 +487,18 @@ class FlightRecorder:
             },
         )
         if seq is not None:
-            self._last_estimate = (e, seq)
+            with self._lock:
+                self._recent_estimates.append((e, seq))
 
     def estimate_seq_of(self, e: Estimate) -> int | None:
-        """``seq`` of the predict call that produced ``e`` (None if it was not the last)."""
-        last = self._last_estimate
-        return last[1] if last is not None and last[0] is e else None
+        """``seq`` of the predict call that produced ``e`` (None if it is not one of the
+        last few: the guidance loop may use an estimate the estimator's thread has just
+        superseded)."""
+        with self._lock:
+            for known, seq in reversed(self._recent_estimates):
+                if known is e:
+                    return seq
+        return None
 
     # ------------------------------------------------------------------ guidance
     def guidance_init(
@@ -509,6 +530,7 @@ class FlightRecorder:
         yaw_rad: float | None,
         hover_thrust_in: float,
         out: GuidanceOutput,
+        measured_tilt_rad: float | None = None,
     ) -> None:
         """One guidance tick: the inputs exactly (for replay), then the output."""
         payload: dict[str, Any] = {
@@ -519,6 +541,7 @@ class FlightRecorder:
             "mode_in": mode.value,
             "tag_age_s": encode_optional(tag_age_s),
             "yaw_in_rad": encode_optional(yaw_rad),
+            "measured_tilt_in_rad": encode_optional(measured_tilt_rad),
             "hover_thrust_in": encode_float(hover_thrust_in),
         }
         payload.update(_guidance_fields(out))
@@ -697,24 +720,25 @@ class RecordingEstimator:
 
     def predict(self, t_s: float) -> None:
         self.inner.predict(t_s)
-        seq = self.recorder.next_seq()
         e = self.inner.estimate()
         self._cached = e
-        self.recorder.estimate(
-            e, seq=seq, t_predict_s=t_s, phase=self._phase, initialized=self.inner.initialized
+        rec, phase, init = self.recorder, self._phase, self.inner.initialized
+        rec.record_call(
+            lambda seq: rec.estimate(e, seq=seq, t_predict_s=t_s, phase=phase, initialized=init)
         )
 
     def fuse(self, m: Measurement) -> FusionStatus:
         self._cached = None
-        seq = self.recorder.next_seq()
-        self.recorder.measurement(m, seq)
+        rec = self.recorder
+        seq = rec.record_call(lambda seq: rec.measurement(m, seq))
         status = self.inner.fuse(m)
-        self.recorder.fusion(status, seq)
+        rec.fusion(status, seq)  # matched to its call by seq, so it may come later
         return status
 
     def set_phase(self, phase: FlightPhase) -> None:
         self._cached = None
-        self.recorder.set_phase(phase, self.recorder.next_seq())
+        rec = self.recorder
+        rec.record_call(lambda seq: rec.set_phase(phase, seq))
         self._phase = phase
         self.inner.set_phase(phase)
 
@@ -745,7 +769,7 @@ class RecordingGuidance(GuidanceController):
         super().reset(yaw_rad)
         rec = self._recorder
         if rec is not None:
-            rec.guidance_reset(rec.next_seq(), yaw_rad)
+            rec.record_call(lambda seq: rec.guidance_reset(seq, yaw_rad))
 
     def update(
         self,
@@ -754,20 +778,25 @@ class RecordingGuidance(GuidanceController):
         mode: GuidanceMode,
         tag_age_s: float | None = None,
         yaw_rad: float | None = None,
+        measured_tilt_rad: float | None = None,
     ) -> GuidanceOutput:
         hover_in = self.hover_thrust
-        out = super().update(t_s, est, mode, tag_age_s, yaw_rad)
+        out = super().update(t_s, est, mode, tag_age_s, yaw_rad, measured_tilt_rad)
         rec = self._recorder
         if rec is not None:
-            rec.guidance_update(
-                rec.next_seq(),
-                t_s=t_s,
-                est=est,
-                mode=mode,
-                tag_age_s=tag_age_s,
-                yaw_rad=yaw_rad,
-                hover_thrust_in=hover_in,
-                out=out,
+            recorder = rec
+            recorder.record_call(
+                lambda seq: recorder.guidance_update(
+                    seq,
+                    t_s=t_s,
+                    est=est,
+                    mode=mode,
+                    tag_age_s=tag_age_s,
+                    yaw_rad=yaw_rad,
+                    hover_thrust_in=hover_in,
+                    out=out,
+                    measured_tilt_rad=measured_tilt_rad,
+                )
             )
         return out
 

@@ -122,6 +122,21 @@ class GuidanceSettings(Section):
             "camera must still find the tag from there [m]."
         ),
     )
+    blind_floor_altitude_m: float = Field(
+        7.0,
+        ge=0.0,
+        le=500.0,
+        description=(
+            "Approaching or tracking without a tag fix, the drone also stays at least this high "
+            "above the NED origin (PX4's local origin, the take-off point): its own altitude "
+            "is known to a few decimetres where the pad's, from phone GPS, is not (metres of "
+            "slow error, an unknown datum). A site assumption: the pad stays well below this "
+            "while blind (the simulator's roof rides 1.5-4.5 m above the take-off point, so "
+            "2.5 m of clearance or more, and the gimbal still finds the tag from 5.5 m or "
+            "less); where the road falls away the drone hovers higher and may not find the "
+            "tag; 0 keeps only the take-off point's ground [m]."
+        ),
+    )
     blind_max_vz_m_s: float = Field(
         0.5,
         gt=0.05,
@@ -228,6 +243,25 @@ class GuidanceSettings(Section):
         le=2.0,
         description="Height of the drone's reference point above the pad: motors cut [m].",
     )
+    cut_max_tilt_deg: float = Field(
+        19.0,
+        gt=0.0,
+        le=45.0,
+        description=(
+            "Largest measured body tilt (the vehicle's reported attitude) at which the motors "
+            "are cut: the attitude freezes when they stop, so the gear meets the roof at this "
+            "tilt. Above it the cut waits (the judge's 20 deg less a margin) [deg]."
+        ),
+    )
+    cut_pause_height_m: float = Field(
+        0.3,
+        ge=0.0,
+        le=3.0,
+        description=(
+            "While the cut gate is shut the descent holds at least this high above the pad, "
+            "above cut_height_m, so that a pause never sinks to the cut height [m]."
+        ),
+    )
     vz_kp_1_s2: float = Field(2.0, gt=0.0, le=50.0, description="Vertical position gain [1/s^2].")
     vz_kd_1_s: float = Field(2.5, gt=0.0, le=50.0, description="Vertical velocity gain [1/s].")
     max_vertical_accel_m_s2: float = Field(
@@ -280,6 +314,10 @@ class GuidanceSettings(Section):
             )
         if self.cut_height_m >= self.tracking_height_m:
             raise ValueError("cut_height_m must be below tracking_height_m")
+        if self.cut_pause_height_m <= self.cut_height_m:
+            raise ValueError("cut_pause_height_m must be above cut_height_m")
+        if self.cut_height_m < self.cut_gate_height_m < self.cut_pause_height_m:
+            raise ValueError("cut_pause_height_m must not be above cut_gate_height_m")
         if self.hover_thrust_min >= self.hover_thrust_max:
             raise ValueError("hover_thrust_min must be below hover_thrust_max")
         if self.thrust_min >= self.thrust_max:
@@ -374,6 +412,49 @@ class MissionSettings(Section):
         gt=0.0,
         le=2.0,
         description="Motors are cut only if the horizontal error is under this [m].",
+    )
+    cut_lead_s: float = Field(
+        0.03,
+        ge=0.0,
+        le=0.5,
+        description=(
+            "The kill is aimed at the cut height: sent this much descent early, at "
+            "cut_height_m + final_descent_rate_m_s * cut_lead_s, for the mission's tick and "
+            "the kill command's latency (with the gear 2 cm under the cut height a late kill "
+            "is a touchdown with the motors running; 0.05 s raised the contact speed to "
+            "0.85-0.96 m/s against the judge's 1 m/s) [s]."
+        ),
+    )
+    touch_height_m: float = Field(
+        0.19,
+        ge=0.0,
+        le=2.0,
+        description=(
+            "At or below this height above the pad the gear is on it: the motors are cut "
+            "whatever the tilt (the contact has happened; running motors on the roof are "
+            "worse), still within cut_max_error_m and with a recent tag fix [m]."
+        ),
+    )
+    cut_max_tag_age_s: float = Field(
+        0.4,
+        gt=0.0,
+        le=5.0,
+        description=(
+            "At the cut height the motors are cut only with a tag fix younger than this [s]. "
+            "Longer than guidance's cut_gate_tag_age_s: centimetres over the pad the bottom "
+            "camera can lose the small tag for a few frames while the gear is about to touch, "
+            "and the filter's prediction drifts a few centimetres in this time."
+        ),
+    )
+    descent_timeout_s: float = Field(
+        30.0,
+        gt=1.0,
+        le=600.0,
+        description=(
+            "A descent lasting longer than this climbs back and retries (counted like the "
+            "other retries): the cut gate can hold the drone paused over the pad for ever, "
+            "e.g. when the speed needs more tilt than cut_max_tilt_deg [s]."
+        ),
     )
     max_descent_retries: int = Field(
         3, ge=0, le=20, description="Climb-backs allowed before the mission aborts [-]."

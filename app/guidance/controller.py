@@ -207,6 +207,7 @@ class GuidanceController:
         p_m, p_a = est.p_m_ned_m, est.p_a_ned_m
         h = float(p_a[2] - p_m[2])
         paused = False
+        pause_floor = -math.inf
         if mode in _TRACKING_MODES:
             if self._h_ref is None:
                 # Take over from an absolute reference (or from nothing) without a jump.
@@ -216,12 +217,25 @@ class GuidanceController:
                     self._h_ref = float(p_a[2]) - self._z_ref
                     self._h_dot_ref = float(est.v_a_ned_m_s[2]) - self._z_dot_ref
             self._z_ref, self._z_target = None, None
-            if mode is GuidanceMode.APPROACH:
-                target, rate = s.approach_altitude_m, s.height_slew_rate_m_s
-            elif mode is GuidanceMode.TRACK:
-                target, rate = s.tracking_height_m, s.height_slew_rate_m_s
-                if tag_age_s is None or tag_age_s > s.blind_tag_age_s:
+            blind = tag_age_s is None or tag_age_s > s.blind_tag_age_s
+            if mode is GuidanceMode.APPROACH or mode is GuidanceMode.TRACK:
+                approach = mode is GuidanceMode.APPROACH
+                target = s.approach_altitude_m if approach else s.tracking_height_m
+                rate = s.height_slew_rate_m_s
+                if blind:  # a height above a pad known from phone GPS alone
                     target = max(target, self.blind_floor_m(est))
+                if target < self._h_ref:
+                    # Never climb to a reference that is on its way down: when the pad's
+                    # estimate jumps up (a first tag fix after a floor set over a pad
+                    # estimated metres too low), restart from the drone's own height.
+                    self._h_ref = max(target, min(self._h_ref, h))
+                h_alt = s.blind_floor_altitude_m + float(p_a[2])
+                if blind and self._h_ref < h_alt:
+                    # The altitude floor is the drone's own altitude: a jump of the pad's
+                    # estimate moves it relative to the pad, never the drone (the reference
+                    # jumps with it and holds the altitude, not slewing up from below).
+                    self._h_ref = h_alt
+                    self._h_dot_ref = float(est.v_a_ned_m_s[2]) if approach else 0.0
             elif mode is GuidanceMode.DESCEND:
                 target, rate = 0.0, s.descent_rate_m_s
                 if self._h_ref <= s.cut_gate_height_m:
@@ -230,11 +244,15 @@ class GuidanceController:
                 gate_closed = self._h_ref <= s.cut_gate_height_m and not gate_open
                 if tag_old or gate_closed:
                     paused, rate = True, 0.0
+                if gate_closed and self._h_ref < s.cut_pause_height_m:
+                    # Waiting for the gate never sinks to the cut: back up to the pause height.
+                    pause_floor, rate = s.cut_pause_height_m, s.final_descent_rate_m_s
             else:  # CLIMB_BACK
                 target = s.tracking_height_m
                 rate = s.climb_back_rate_m_s if self._h_ref < target else s.height_slew_rate_m_s
             if paused:
-                target = self._h_ref  # stop where we are (easing out, never jumping)
+                # Stop where we are (easing out, never jumping), or at the pause floor.
+                target = max(self._h_ref, pause_floor)
             # The reference's own acceleration is not fed forward: it steps by
             # height_ref_accel_m_s2 where the ramp starts, and the PD follows it smoothly.
             self._h_ref, self._h_dot_ref, _ = slew(
@@ -267,22 +285,38 @@ class GuidanceController:
         return self._z_ref, self._z_dot_ref, 0.0, False
 
     def blind_floor_m(self, est: Estimate) -> float:
-        """Lowest height reference while blind (no recent tag fix): ``blind_floor_height_m``,
-        and ``tracking_height_m + blind_floor_sigma_k * sigma_u_z`` (the estimator's 1-sigma
-        of the relative height, weak while the pad's height comes from phone GPS), capped at
-        ``blind_floor_max_m``."""
+        """Lowest height above the estimated pad while blind (no recent tag fix).
+
+        ``blind_floor_height_m``, and ``tracking_height_m + blind_floor_sigma_k * sigma_u_z``
+        (the estimator's 1-sigma of the relative height, weak while the pad's height comes
+        from phone GPS), capped at ``blind_floor_max_m`` so the gimbal camera can find the
+        tag; and, whatever the pad's estimate, the height that keeps the drone
+        ``blind_floor_altitude_m`` above the NED origin (its own altitude, known to a few
+        decimetres): ``blind_floor_altitude_m + p_a,z``.
+        """
         s = self.settings
         var_z = float(est.P_rel_ned_m2[2, 2])
         sigma_z = math.sqrt(var_z) if math.isfinite(var_z) and var_z > 0.0 else 0.0
         floor = max(s.blind_floor_height_m, s.tracking_height_m + s.blind_floor_sigma_k * sigma_z)
-        return min(floor, max(s.blind_floor_max_m, s.blind_floor_height_m))
+        floor = min(floor, max(s.blind_floor_max_m, s.blind_floor_height_m))
+        pad_down_m = float(est.p_a_ned_m[2])
+        if math.isfinite(pad_down_m):
+            floor = max(floor, s.blind_floor_altitude_m + pad_down_m)
+        return floor
 
-    def cut_gate_open(self, est: Estimate, tag_age_s: float | None, tilt_rad: float) -> bool:
-        """The cut gate: a recent tag fix, horizontal error and relative speed small, and the
-        commanded tilt under ``cut_gate_tilt_min_deg`` or at most ``cut_gate_tilt_margin_deg``
-        above the steady drag tilt atan(k_d v^2 / m g) at the pad's speed (the attitude
-        law's drag model). Below
-        ``cut_gate_height_m`` the descent goes on (and the cut is allowed) only while it holds.
+    def cut_gate_open(
+        self,
+        est: Estimate,
+        tag_age_s: float | None,
+        tilt_rad: float,
+        measured_tilt_rad: float | None = None,
+    ) -> bool:
+        """The cut gate: a recent tag fix, horizontal error and relative speed small, the
+        commanded tilt ``tilt_rad`` under ``cut_gate_tilt_min_deg`` or at most
+        ``cut_gate_tilt_margin_deg`` above the steady drag tilt atan(k_d v^2 / m g) at the
+        pad's speed (the attitude law's drag model), and the vehicle's measured tilt (when
+        given) at most ``cut_max_tilt_deg``. Below ``cut_gate_height_m`` the descent goes on
+        (and the cut is allowed) only while it holds.
         """
         s, af = self.settings, self.airframe
         d_h = float(np.linalg.norm(horizontal(est.p_rel_ned_m)))
@@ -299,6 +333,7 @@ class GuidanceController:
                 math.radians(s.cut_gate_tilt_min_deg),
                 drag_tilt + math.radians(s.cut_gate_tilt_margin_deg),
             )
+            and (measured_tilt_rad is None or measured_tilt_rad <= math.radians(s.cut_max_tilt_deg))
         )
 
     # ----------------------------------------------------------------- yaw
@@ -327,6 +362,7 @@ class GuidanceController:
         mode: GuidanceMode,
         tag_age_s: float | None = None,
         yaw_rad: float | None = None,
+        measured_tilt_rad: float | None = None,
     ) -> GuidanceOutput:
         """One guidance tick at ``t_s`` from the estimate ``est`` in ``mode``.
 
@@ -334,6 +370,7 @@ class GuidanceController:
         mode. TRACK stays above ``blind_floor_height_m`` while it exceeds
         ``blind_tag_age_s``; DESCEND pauses while it exceeds ``descent_pause_tag_age_s``.
         ``yaw_rad`` is the vehicle's yaw, used only to initialise the yaw setpoint.
+        ``measured_tilt_rad`` is the vehicle's reported tilt, for the cut gate.
         A non-finite estimate or time never reaches the setpoint: see :meth:`_invalid`.
         """
         if not (math.isfinite(t_s) and estimate_is_finite(est)):
@@ -380,7 +417,7 @@ class GuidanceController:
 
         # Vertical: PD on the height reference plus feed-forward; hover thrust refined.
         tilt_cmd = math.acos(max(-1.0, min(1.0, math.cos(att.roll_rad) * math.cos(att.pitch_rad))))
-        gate = self.cut_gate_open(est, tag_age_s, tilt_cmd)
+        gate = self.cut_gate_open(est, tag_age_s, tilt_cmd, measured_tilt_rad)
         z_ref, vz_ref, az_ff, paused = self._vertical_reference(mode, est, dt, tag_age_s, gate)
         z, vz = float(est.p_m_ned_m[2]), float(est.v_m_ned_m_s[2])
         # PD written as a velocity loop, kd * (kp/kd * e_z + vz_ref - vz): in the tracking

@@ -7,6 +7,11 @@ camera: the gimbal's reported attitude), predicts where the pad should be from t
 filter's estimate, and runs :class:`app.camera.pipeline.CameraPipeline` in a thread
 executor of its own (OpenCV and the detector release the GIL), so image work never
 blocks the event loop nor the executor MAVSDK's calls use.
+
+A lost camera's full-frame search is the costly case (tens of ms a frame), so while a
+camera tracks no tag it searches at most ``detector.lost_search_rate_hz`` frames a second,
+and none in which the filter says the pad cannot be seen: behind the camera, or too small
+to decode (``detector.min_predicted_cell_px``). Tracking runs at the full frame rate.
 """
 
 from __future__ import annotations
@@ -36,12 +41,14 @@ SourceFactory = Callable[[CameraSourceSettings], FrameSource]
 
 @dataclass
 class CameraStats:
-    """What one camera did: frames processed, detections, frames without orientation."""
+    """What one camera did: frames taken, detections, frames without orientation, frames
+    not searched (lost: over the search rate, or the filter says the pad is out of sight)."""
 
     frames: int = 0
     detections: int = 0
     no_attitude: int = 0
     errors: int = 0
+    skipped: int = 0
 
 
 class CameraPipelineSource:
@@ -70,6 +77,7 @@ class CameraPipelineSource:
         ]
         self._pipelines = dict(pipelines or {})
         self.stats = {cid: CameraStats() for cid, _ in self.cameras}
+        self._last_search: dict[CameraId, float] = {}
 
     def _pipeline(self, cid: CameraId) -> CameraPipeline:
         if cid not in self._pipelines:
@@ -92,19 +100,41 @@ class CameraPipelineSource:
 
     def _prediction(
         self, cid: CameraId, R_nc: FloatArray, R_nb: FloatArray | None
-    ) -> PixelPrediction | None:
+    ) -> tuple[PixelPrediction | None, bool]:
+        """The filter's pixel prediction (or None), and whether the filter puts the pad
+        clearly behind the camera (more than 3 sigma and the pad's size behind it)."""
         est = self.estimate() if self.estimate is not None else None
         if est is None or R_nb is None:
-            return None
+            return None, False
         src = self.settings.gimbal if cid is CameraId.GIMBAL else self.settings.bottom
         p_cam = est.p_m_ned_m + R_nb @ np.asarray(src.lever_arm_body_m)
         v = est.v_a_ned_m_s
         heading = float(np.arctan2(v[1], v[0])) if float(np.hypot(v[0], v[1])) > 2.0 else None
         sigma = float(np.sqrt(max(np.trace(est.P_rel_ned_m2) / 3.0, 0.0)))
         model = self._pipeline(cid).model
-        return prediction_from_los(
-            model, R_nc, est.p_a_ned_m - p_cam, self.settings, heading_rad=heading, sigma_m=sigma
+        rel = est.p_a_ned_m - p_cam
+        depth = float((np.asarray(R_nc).T @ rel)[2])
+        behind = depth + 3.0 * sigma + self.settings.pad.size_m < 0.0
+        pred = prediction_from_los(
+            model, R_nc, rel, self.settings, heading_rad=heading, sigma_m=sigma
         )
+        return pred, behind
+
+    def _search(
+        self, pipeline: CameraPipeline, t_s: float, pred: PixelPrediction | None, behind: bool
+    ) -> bool:
+        """Whether to search this frame (always while tracking; see the module's text)."""
+        if pipeline.tracker.own_prediction(t_s) is not None:
+            return True
+        d = self.settings.detector
+        if behind or (pred is not None and pred.cell_px < d.min_predicted_cell_px):
+            return False
+        last = self._last_search.get(pipeline.camera)
+        # (1 ms of slack: frames at exactly the budget's period are not refused by rounding)
+        if last is not None and 0.0 <= t_s - last < 1.0 / d.lost_search_rate_hz - 1e-3:
+            return False
+        self._last_search[pipeline.camera] = t_s
+        return True
 
     async def _camera(
         self,
@@ -137,7 +167,12 @@ class CameraPipelineSource:
                     R_nc, R_nb = self.camera_rotation(cid, frame.t_s)
                     if R_nc is None:
                         stats.no_attitude += 1
-                    pred = None if R_nc is None else self._prediction(cid, R_nc, R_nb)
+                    pred, behind = (
+                        (None, False) if R_nc is None else self._prediction(cid, R_nc, R_nb)
+                    )
+                    if not self._search(pipeline, frame.t_s, pred, behind):
+                        stats.skipped += 1
+                        continue
                     try:
                         result: CameraResult = await loop.run_in_executor(
                             pool, pipeline.process, frame, R_nc, pred, R_nb

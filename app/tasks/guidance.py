@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 
-from app.frames import euler_from_R_ned_from_body
+from app.frames import euler_from_R_ned_from_body, tilt_to_road_rad
 from app.guidance.controller import GuidanceController
 from app.logs import get_logger
 from app.measurements import AttitudeSetpoint
@@ -23,6 +23,16 @@ log = get_logger("guidance")
 def hover_setpoint(t_s: float, yaw_rad: float, hover_thrust: float) -> AttitudeSetpoint:
     """Level attitude at ``yaw_rad`` with the hover thrust."""
     return AttitudeSetpoint(t_s, 0.0, 0.0, yaw_rad, hover_thrust)
+
+
+def vehicle_tilt_rad(ctx: FlightContext, t_s: float) -> float | None:
+    """The vehicle's reported tilt now against the pad's roof (its grade from the pad's
+    estimated velocity), or None when no attitude has arrived yet."""
+    R = ctx.vehicle.attitude_at(t_s)
+    if R is None:
+        return None
+    est = ctx.estimate
+    return tilt_to_road_rad(R, None if est is None else est.v_a_ned_m_s)
 
 
 def vehicle_yaw_rad(ctx: FlightContext, t_s: float) -> float:
@@ -45,7 +55,12 @@ async def guidance_task(ctx: FlightContext, controller: GuidanceController) -> N
         est, version, mode = ctx.estimate, ctx.estimate_version, ctx.guidance_mode
         if mode is not None and est is not None:
             out = controller.update(
-                now, est, mode, ctx.tag_age_s(now), yaw_rad=vehicle_yaw_rad(ctx, now)
+                now,
+                est,
+                mode,
+                ctx.tag_age_s(now),
+                yaw_rad=vehicle_yaw_rad(ctx, now),
+                measured_tilt_rad=vehicle_tilt_rad(ctx, now),
             )
             ctx.last_guidance = out
             sp = out.setpoint

@@ -29,7 +29,7 @@ from app.mission import (
 )
 from app.tasks.context import FlightContext, ticker
 from app.tasks.failsafe import ConsistencyMonitor, LinkMonitor
-from app.tasks.guidance import vehicle_yaw_rad
+from app.tasks.guidance import vehicle_tilt_rad, vehicle_yaw_rad
 from app.tasks.preflight import preflight_problems
 from app.vehicle.interface import AutopilotMode, VehicleError
 
@@ -126,6 +126,7 @@ class MissionRunner:
             stop_requested=self.stop_requested,
             start_requested=self.start_requested,
             preflight_ok=preflight_ok,
+            tilt_rad=vehicle_tilt_rad(ctx, now),
         )
         out = ctx.last_guidance
         if out is not None and ctx.estimate is not None and ctx.guidance_mode is not None:

@@ -46,8 +46,8 @@ class TaskSettings(Section):
         0.05,
         gt=0.0,
         le=5.0,
-        description="A single fusion taking longer than this is logged (it holds up the "
-        "event loop, guidance included) [s].",
+        description="A single fusion taking longer than this is logged (the estimator runs "
+        "on its own thread: a slow fusion delays the estimate, not the guidance loop) [s].",
     )
     nice: int = Field(
         0,
