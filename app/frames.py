@@ -115,8 +115,9 @@ def tilt_to_road_rad(
     if not (math.isfinite(v_h) and math.isfinite(vd)) or v_h < min_speed_m_s:
         return tilt_rad_of(R_ned_from_body_)
     grade = -vd / v_h
-    n = np.array([grade * vn / v_h, grade * ve / v_h, 1.0]) / math.sqrt(1.0 + grade * grade)
-    cos_t = float(np.asarray(R_ned_from_body_)[:, 2] @ n)
+    # Body z in NED (the third column of R) against the roof's downward normal.
+    (_, _, zn), (_, _, ze), (_, _, zd) = np.asarray(R_ned_from_body_).tolist()
+    cos_t = (grade * (zn * vn + ze * ve) / v_h + zd) / math.sqrt(1.0 + grade * grade)
     return math.acos(max(-1.0, min(1.0, cos_t)))
 
 

@@ -297,6 +297,7 @@ def run_trial(
     last_phone_arrival: float | None = None
     mode: GuidanceMode | None = None
     out: GuidanceOutput | None = None
+    tilt_ins, tilt_ins_t = 0.0, -math.inf  # the INS tilt against the roof, and when
     e: Estimate | None = None
     e_stale = False
     ready = False
@@ -349,6 +350,7 @@ def run_trial(
             R_ins = world.ins.attitude(world.truth)
             yaw_ins = euler_from_R_ned_from_body(R_ins)[2]
             tilt_ins = tilt_to_road_rad(R_ins, None if e is None else e.v_a_ned_m_s)
+            tilt_ins_t = t
             if mode is not None and e is not None and autopilot.mode is _OFFBOARD:
                 if out is None:
                     guidance.reset(yaw_ins)  # a fresh take-over, as START_OFFBOARD does
@@ -379,8 +381,12 @@ def run_trial(
                 offboard_active=autopilot.offboard_active,
                 start_requested=ready,
                 preflight_ok=ready,
-                tilt_rad=tilt_to_road_rad(
-                    world.ins.attitude(world.truth), None if e is None else e.v_a_ned_m_s
+                tilt_rad=(
+                    tilt_ins
+                    if tilt_ins_t == t
+                    else tilt_to_road_rad(
+                        world.ins.attitude(world.truth), None if e is None else e.v_a_ned_m_s
+                    )
                 ),
             )
             if out is not None and mode is not None:
