@@ -305,9 +305,8 @@ class CameraRenderer:
         """A uint8 mono image of the scene from ``camera`` with ``pad`` where it is."""
         sc = self.scene
         m = self.model
-        R_np = np.asarray(pad.R_ned_from_pad, dtype=np.float64)
-        R_pc = (R_np.T @ np.asarray(camera.R_ned_from_cam, dtype=np.float64)).astype(np.float32)
-        o = (R_np.T @ (np.asarray(camera.p_ned_m) - np.asarray(pad.p_ned_m))).astype(np.float32)
+        R_pc64, o64 = camera_in_pad(camera, pad)
+        R_pc, o = R_pc64.astype(np.float32), o64.astype(np.float32)
         # Rays in the pad frame, one component per array.
         rx, ry, rz = self._rx, self._ry, self._rz
         dx = R_pc[0, 0] * rx + R_pc[0, 1] * ry + R_pc[0, 2] * rz
@@ -357,7 +356,7 @@ class CameraRenderer:
                 light[idx] = 0.9
             else:
                 # Road fixed to the ground: NED coordinates of the hit point.
-                R32 = R_np.astype(np.float32)
+                R32 = np.asarray(pad.R_ned_from_pad, dtype=np.float32)
                 p0 = np.asarray(pad.p_ned_m, dtype=np.float32)
                 north = R32[0, 0] * xi + R32[0, 1] * yi + R32[0, 2] * plane_z + p0[0]
                 east = R32[1, 0] * xi + R32[1, 1] * yi + R32[1, 2] * plane_z + p0[1]
@@ -496,9 +495,7 @@ class FastCameraRenderer(CameraRenderer):
         """A uint8 mono image of the scene from ``camera`` with ``pad`` where it is."""
         sc = self.scene
         m = self.model
-        R_np = np.asarray(pad.R_ned_from_pad, dtype=np.float64)
-        R_pc = R_np.T @ np.asarray(camera.R_ned_from_cam, dtype=np.float64)
-        o = R_np.T @ (np.asarray(camera.p_ned_m, dtype=np.float64) - np.asarray(pad.p_ned_m))
+        R_pc, o = camera_in_pad(camera, pad)
         # Background at half resolution: sky, road, the car's lower body.
         g = self._half
         u2, w = g.directions(R_pc)
@@ -774,6 +771,15 @@ def _plane_mask(
     lo = ((-half_x - o[0]) / h, (-half_y - o[1]) / h)
     hi = ((half_x - o[0]) / h, (half_y - o[1]) / h)
     return cv2.bitwise_and(cv2.inRange(u2, lo, hi), down)
+
+
+def camera_in_pad(camera: CameraPose, pad: PadPose) -> tuple[FloatArray, FloatArray]:
+    """(R_pad_from_cam, the camera's position in the pad frame [m]), in float64: what both
+    renderers intersect their rays with."""
+    R_np = np.asarray(pad.R_ned_from_pad, dtype=np.float64)
+    R_pc = R_np.T @ np.asarray(camera.R_ned_from_cam, dtype=np.float64)
+    o = R_np.T @ (np.asarray(camera.p_ned_m, dtype=np.float64) - np.asarray(pad.p_ned_m))
+    return R_pc, o
 
 
 def pad_in_camera(camera: CameraPose, pad: PadPose) -> FloatArray:
