@@ -69,6 +69,7 @@ class DriveConfig:
     # its prior init_sigma_pad_down_m too, so that the filter's model is true)
     gps_alt_datum_offset_m: float = 0.0  # phone altitude minus PX4 altitude (truth)
     gps_bias_walk: bool = True
+    imu_bias_ned_m_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)  # constant, added to the IMU
     with_noise: bool = True
     road: Road = field(default=CURVY_ROAD)
 
@@ -165,8 +166,9 @@ def make_drive(cfg: DriveConfig, settings: EstimatorSettings, seed: int) -> Driv
         )
         meas.append((float(t[i]), m))
     si = s.phone_imu_sigma_m_s2
+    imu_bias = np.asarray(cfg.imu_bias_ned_m_s2, dtype=float)
     for i in idx(cfg.imu_rate_hz):
-        a = a_a[i] + si * rng.normal(0.0, 1.0, 3) * noise
+        a = a_a[i] + imu_bias + si * rng.normal(0.0, 1.0, 3) * noise
         meas.append((float(t[i]), PhoneImuSample(float(t[i]), a, t_arrival_s=float(t[i]))))
     sh = cfg.gps_h_accuracy_m * s.gps_h_sigma_per_accuracy
     svv = cfg.gps_v_accuracy_m * s.gps_v_sigma_per_accuracy

@@ -27,7 +27,7 @@ def _gps(t: float, p: np.ndarray) -> PhoneGpsFix:
 def test_initialised_after_ins_and_a_pad_fix() -> None:
     est = RelativeEstimator(EstimatorSettings(), ORIGIN)
     assert not est.initialized and est.t_s is None
-    assert est.estimate().x.shape == (21,)
+    assert est.estimate().x.shape == (24,)
     est.fuse(InsMeasurement(0.0, np.array([0.0, 0.0, -10.0]), Z, Z))
     assert not est.initialized
     est.fuse(_gps(0.0, np.array([30.0, 0.0, -1.5])))

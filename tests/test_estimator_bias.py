@@ -91,3 +91,30 @@ def test_a_phone_altitude_datum_goes_into_the_bias_not_the_pad(datum_m: float) -
     sigma_down = np.sqrt(b.P[:, P_A, P_A][:, 2, 2])
     assert sigma_down[-1] <= 1.2 * OURS.init_sigma_pad_down_m
     assert np.all(np.abs(err_down) <= 3.0 * sigma_down)
+
+
+def test_the_filter_learns_a_phone_imu_bias_on_gps_alone() -> None:
+    """A phone accelerometer 0.15 m/s^2 off (per axis) on GPS alone: the IMU bias states
+    (24 states) learn it within 3 sigma, and the pad's estimated velocity stays closer to
+    the truth than the 21-state filter's, which takes the bias for the car accelerating."""
+    cfg = dataclasses.replace(
+        CFG, camera=False, gps_bias_ned_m=(0.0, 0.0, 0.0), imu_bias_ned_m_s2=(0.15, -0.15, 0.1)
+    )
+    without = EstimatorSettings(imu_bias_states=False)
+    errors = {}
+    for name, s in (("with", OURS), ("without", without)):
+        d = make_drive(cfg, s, 3)
+        run = run_drive(d, s)
+        t = run.index * 0.01
+        late = t >= 20.0
+        v_true = d.v_a[run.index]
+        errors[name] = float(np.sqrt(np.mean((run.x[late, 12:14] - v_true[late, :2]) ** 2)))
+        if name == "with":
+            e = run.estimator.estimate()
+            assert e.x.shape == (24,)
+            sigma = np.sqrt(np.diag(e.P)[21:24])
+            assert np.all(np.abs(e.imu_bias_ned_m_s2 - [0.15, -0.15, 0.1]) <= 3.0 * sigma)
+            assert np.all(sigma < 0.1)
+        else:
+            assert run.estimator.estimate().x.shape == (21,)
+    assert errors["with"] < 0.8 * errors["without"]

@@ -14,6 +14,7 @@ from app.estimator.process import (
     BLK_A_A,
     BLK_A_M,
     BLK_B,
+    BLK_C,
     BLK_P_A,
     BLK_P_M,
     BLK_V_A,
@@ -80,7 +81,7 @@ ROWS = {
     "gps": (((BLK_P_A, 1.0), (BLK_B, 1.0)), ((BLK_V_A, 1.0),)),
     "gps_pos": (((BLK_P_A, 1.0), (BLK_B, 1.0)),),
     "cam": (((BLK_P_M, 1.0), (BLK_P_A, -1.0)),),
-    "imu": (((BLK_A_A, 1.0),),),
+    "imu": (((BLK_A_A, 1.0), (BLK_C, 1.0)),),
 }
 
 
@@ -95,15 +96,18 @@ def _random_obs(rng: np.random.Generator, t: float) -> Observation:
     return Observation(MeasurementKind.INS, t, tuple(rows))
 
 
-@pytest.mark.parametrize("k", [6, 7])
+@pytest.mark.parametrize("k", [6, 7, 8])
 def test_block_filter_equals_dense_joseph_reference(k: int) -> None:
-    """Two independent implementations: block (per axis, rank-1) vs dense Joseph form."""
+    """Two independent implementations: block (per axis, rank-1) vs dense Joseph form.
+    k = 6: the paper; 7: with the GPS bias; 8: and the IMU bias (the rows drop the bias
+    columns a smaller k does not have)."""
     rng = np.random.default_rng(k)
     A = rng.normal(size=(3, k, k))
     P0 = A @ A.transpose(0, 2, 1) + np.eye(k)
     x0 = rng.normal(size=(3, k))
     q_b = np.array([0.01, 0.01, 0.05])
-    bk = BlockKalman(k, 4.0, 1.0, q_b, 0.0, x0, P0)
+    q_c = np.array([0.002, 0.003, 0.001])
+    bk = BlockKalman(k, 4.0, 1.0, q_b, 0.0, x0, P0, q_c_axes=q_c)
     x, P = axes_to_full(x0, P0)
     t = 0.0
     for _ in range(300):
@@ -112,7 +116,8 @@ def test_block_filter_equals_dense_joseph_reference(k: int) -> None:
         bk.predict_to(t)
         _, Fa = axes_to_full(np.zeros((3, k)), np.stack([F_axis(dt, k)] * 3))
         _, Qa = axes_to_full(
-            np.zeros((3, k)), np.stack([Q_axis(dt, 4.0, 1.0, q_b[a], k) for a in range(3)])
+            np.zeros((3, k)),
+            np.stack([Q_axis(dt, 4.0, 1.0, q_b[a], k, q_c[a]) for a in range(3)]),
         )
         x, P = kalman.predict(x, P, Fa, Qa)
         obs = _random_obs(rng, t)

@@ -66,10 +66,10 @@ def test_other_settings_replay_differs_and_reports_how_much(flight: SyntheticLog
     assert "other settings" in text and "DIFFERENT" in text and "vs truth" in text
 
 
-def test_the_paper_18_state_filter_replays_against_a_21_state_log(flight: SyntheticLog) -> None:
+def test_the_paper_18_state_filter_replays_against_a_24_state_log(flight: SyntheticLog) -> None:
     paper = flight.settings.estimator.model_copy(update={"gps_bias_states": False})
     r = replay_log(flight.path, paper)
-    assert (r.state_size_recorded, r.state_size_replayed) == (21, 18)
+    assert (r.state_size_recorded, r.state_size_replayed) == (24, 18)
     assert r.rmse_p_rel_vs_recorded_m is not None and 0.0 < r.rmse_p_rel_vs_recorded_m < 100.0
 
 

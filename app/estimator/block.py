@@ -1,4 +1,4 @@
-"""The filter's fast core: the paper's 18- (or 21-) state Kalman filter as three per-axis blocks.
+"""The filter's fast core: the paper's 18-state Kalman filter (21, 24 with biases) per axis.
 
 F, Q and every H of the paper are Kronecker products with I3 and every measurement
 covariance is diagonal in NED (:mod:`app.estimator.process`, :mod:`.observation`), so the
@@ -49,10 +49,11 @@ class Fusion(NamedTuple):
 
 
 class BlockKalman:
-    """Three per-axis k-state filters (k = 6: paper; k = 7: with the GPS bias).
+    """Three per-axis k-state filters (k = 6: paper; 7: with the GPS bias; 8: and the IMU's).
 
-    ``x_axes`` (3, k), ``P_axes`` (3, k, k); ``q_b_axes`` (3,) is the bias random-walk PSD
-    per axis [m^2/s] (ignored for k = 6).
+    ``x_axes`` (3, k), ``P_axes`` (3, k, k); ``q_b_axes`` (3,) is the GPS bias random-walk
+    PSD per axis [m^2/s] (ignored for k = 6), ``q_c_axes`` (3,) the IMU bias's [m^2/s^5]
+    (used for k = 8).
     """
 
     def __init__(
@@ -65,12 +66,16 @@ class BlockKalman:
         x_axes: FloatArray,
         P_axes: FloatArray,
         q_w_a_down: float | None = None,
+        q_c_axes: FloatArray | None = None,
     ) -> None:
         self.k = k
         self.q_w_m = q_w_m
         self.q_w_a = q_w_a
         self.q_w_a_down = q_w_a if q_w_a_down is None else float(q_w_a_down)
         self.q_b_axes = np.asarray(q_b_axes, dtype=float).reshape(3)
+        self.q_c_axes = (
+            np.zeros(3) if q_c_axes is None else np.asarray(q_c_axes, dtype=float).reshape(3)
+        )
         self.t_s = float(t_s)
         self._n1 = k + 1
         self._L = (k + 1) * (k + 1)
@@ -166,7 +171,14 @@ class BlockKalman:
             Qa = np.zeros((3, n1, n1))
             for i in range(3):
                 q_a = self.q_w_a_down if i == 2 else self.q_w_a
-                Qa[i, :k, :k] = Q_axis(dt_s, self.q_w_m, q_a, float(self.q_b_axes[i]), k)
+                Qa[i, :k, :k] = Q_axis(
+                    dt_s,
+                    self.q_w_m,
+                    q_a,
+                    float(self.q_b_axes[i]),
+                    k,
+                    float(self.q_c_axes[i]),
+                )
             hit = (mt, Qa.reshape(3, self._L))
             if len(self._mt_cache) >= _CACHE_MAX:
                 self._mt_cache.clear()

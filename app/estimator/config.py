@@ -117,6 +117,25 @@ class EstimatorSettings(Section):
     phone_imu_sigma_m_s2: float = Field(
         0.6, gt=0.0, le=100.0, description="Phone IMU acceleration sigma [m/s^2] (paper: 0.6)."
     )
+    imu_bias_states: bool = Field(
+        True,
+        description=(
+            "Estimate a 3-D bias of the phone's accelerometer in NED as well (24 states; only "
+            "with gps_bias_states: without them the filter is the paper's 18 states)."
+        ),
+    )
+    imu_bias_sigma_m_s2: float = Field(
+        0.1, gt=0.0, le=10.0, description="Prior sigma of the phone IMU bias per axis [m/s^2]."
+    )
+    imu_bias_psd_m2_s5: float = Field(
+        1e-5,
+        ge=0.0,
+        le=10.0,
+        description=(
+            "Random-walk PSD of the phone IMU bias [m^2/s^5] (the bias drifts with the phone's "
+            "temperature and tilt on the roof)."
+        ),
+    )
     camera_sigma_m: float = Field(
         0.2,
         gt=0.0,

@@ -39,11 +39,13 @@ from app.estimator.observation import MeasurementKind, Observation
 from app.estimator.process import (
     BLK_A_M,
     BLK_B,
+    BLK_C,
     BLK_P_A,
     BLK_P_M,
     BLK_V_M,
     K_PAPER,
     K_WITH_BIAS,
+    K_WITH_IMU_BIAS,
 )
 from app.estimator.state import Estimate
 from app.estimator.status import FusionCounters, FusionStatus, Reason
@@ -93,13 +95,18 @@ def kind_of(m: Measurement) -> MeasurementKind:
 
 
 class RelativeEstimator:
-    """Drone and pad in NED: 18 states (paper) or 21 with the phone GPS bias."""
+    """Drone and pad in NED: 18 states (paper), 21 with the phone GPS bias, 24 with the
+    phone IMU bias too."""
 
     def __init__(self, settings: EstimatorSettings, origin: GeodeticOrigin) -> None:
         self.settings = settings
         self.origin = origin
         s = settings
-        self.k = K_WITH_BIAS if s.gps_bias_states else K_PAPER
+        self.k = (
+            (K_WITH_IMU_BIAS if s.imu_bias_states else K_WITH_BIAS)
+            if s.gps_bias_states
+            else K_PAPER
+        )
         self._phase = FlightPhase.APPROACH
         self._prior_var = self._prior_variances()
         self._core: BlockKalman | None = None
@@ -125,7 +132,7 @@ class RelativeEstimator:
             MeasurementKind.CAMERA_GIMBAL: s.reset_camera_after_s,
             MeasurementKind.CAMERA_BOTTOM: s.reset_camera_after_s,
         }
-        bias = (BLK_P_A, BLK_B) if self.k == K_WITH_BIAS else (BLK_P_A,)
+        bias = (BLK_P_A, BLK_B) if self.k > BLK_B else (BLK_P_A,)
         self._reset_blocks: dict[MeasurementKind, tuple[int, ...]] = {
             MeasurementKind.INS: (BLK_P_M, BLK_V_M, BLK_A_M),
             MeasurementKind.PHONE_GPS: bias,
@@ -234,8 +241,10 @@ class RelativeEstimator:
         """Per-axis prior variances (3, k)."""
         s = self.settings
         p, v, a = s.init_sigma_p_m**2, s.init_sigma_v_m_s**2, s.init_sigma_a_m_s2**2
-        var = np.tile(np.array([p, v, a, p, v, a, 0.0][: self.k]), (3, 1))
-        if self.k == K_WITH_BIAS:
+        var = np.tile(np.array([p, v, a, p, v, a, 0.0, 0.0][: self.k]), (3, 1))
+        if self.k > BLK_C:
+            var[:, BLK_C] = s.imu_bias_sigma_m_s2**2
+        if self.k > BLK_B:
             var[:, BLK_B] = [
                 s.gps_bias_h_sigma_m**2,
                 s.gps_bias_h_sigma_m**2,
@@ -264,6 +273,7 @@ class RelativeEstimator:
             np.zeros((3, self.k)),
             P0,
             q_w_a_down=s.q_w_pad_down,
+            q_c_axes=np.full(3, s.imu_bias_psd_m2_s5),
         )
         self._base = self._core.snapshot()
 

@@ -3,9 +3,10 @@
 The paper's 18-state model is F = diag(F_m, F_a), F_m = F_a = F3 (x) I3 and
 Q = diag(q_w_m, q_w_a) (x) Q0 (x) I3. Because every block is a Kronecker product with I3,
 the three NED axes never mix: per axis the state is the k-vector
-[p_m, v_m, a_m, p_a, v_a, a_a(, b)] with k = 6 (paper) or 7 (with the GPS bias b, a random
-walk). The full state index of block ``j`` on axis ``i`` is ``3 j + i``, which is exactly
-the layout of :mod:`app.estimator.state` (P_M = 0:3, V_M = 3:6, ...).
+[p_m, v_m, a_m, p_a, v_a, a_a(, b(, c))] with k = 6 (paper), 7 (with the GPS bias b, a
+random walk) or 8 (and the phone IMU's bias c, a random walk). The full state index of
+block ``j`` on axis ``i`` is ``3 j + i``, which is exactly the layout of
+:mod:`app.estimator.state` (P_M = 0:3, V_M = 3:6, ...).
 """
 
 from __future__ import annotations
@@ -16,9 +17,10 @@ from numpy.typing import NDArray
 from app.frames import FloatArray
 
 # Per-axis block indices (block j of the state lives at full indices 3j .. 3j+2).
-BLK_P_M, BLK_V_M, BLK_A_M, BLK_P_A, BLK_V_A, BLK_A_A, BLK_B = range(7)
+BLK_P_M, BLK_V_M, BLK_A_M, BLK_P_A, BLK_V_A, BLK_A_A, BLK_B, BLK_C = range(8)
 K_PAPER = 6
 K_WITH_BIAS = 7
+K_WITH_IMU_BIAS = 8
 
 
 def F3(dt_s: float) -> FloatArray:
@@ -41,7 +43,7 @@ def Q0(dt_s: float) -> FloatArray:
 
 
 def F_axis(dt_s: float, k: int) -> FloatArray:
-    """Per-axis transition (k, k): diag(F3, F3) and, for k = 7, 1 for the bias random walk."""
+    """Per-axis transition (k, k): diag(F3, F3) and 1 for each bias random walk (k > 6)."""
     F = np.eye(k)
     f3 = F3(dt_s)
     F[0:3, 0:3] = f3
@@ -49,14 +51,19 @@ def F_axis(dt_s: float, k: int) -> FloatArray:
     return F
 
 
-def Q_axis(dt_s: float, q_w_m: float, q_w_a: float, q_b: float, k: int) -> FloatArray:
-    """Per-axis process noise (k, k): diag(q_w_m Q0, q_w_a Q0) and q_b T for the bias."""
+def Q_axis(
+    dt_s: float, q_w_m: float, q_w_a: float, q_b: float, k: int, q_c: float = 0.0
+) -> FloatArray:
+    """Per-axis process noise (k, k): diag(q_w_m Q0, q_w_a Q0), q_b T for the GPS bias and
+    q_c T for the IMU bias."""
     Q = np.zeros((k, k))
     q0 = Q0(dt_s)
     Q[0:3, 0:3] = q_w_m * q0
     Q[3:6, 3:6] = q_w_a * q0
-    if k > K_PAPER:
+    if k > BLK_B:
         Q[BLK_B, BLK_B] = q_b * dt_s
+    if k > BLK_C:
+        Q[BLK_C, BLK_C] = q_c * dt_s
     return Q
 
 

@@ -21,8 +21,11 @@ V_A = slice(12, 15)
 A_A = slice(15, 18)
 B_GPS = slice(18, 21)
 """Bias of the phone's GPS relative to the drone's NED frame (not in the paper)."""
+B_IMU = slice(21, 24)
+"""Bias of the phone's accelerometer in NED (not in the paper)."""
 N_PAPER_STATES = 18
 N_STATES_WITH_BIAS = 21
+N_STATES_WITH_IMU_BIAS = 24
 
 
 @dataclass(frozen=True, slots=True)
@@ -66,6 +69,13 @@ class Estimate:
         if self.x.shape[0] < N_STATES_WITH_BIAS:
             return np.zeros(3)
         return self.x[B_GPS]
+
+    @property
+    def imu_bias_ned_m_s2(self) -> FloatArray:
+        """Phone IMU bias c (phone sample = a_a + c); zeros without the IMU bias states."""
+        if self.x.shape[0] < N_STATES_WITH_IMU_BIAS:
+            return np.zeros(3)
+        return self.x[B_IMU]
 
     @property
     def p_rel_ned_m(self) -> FloatArray:
