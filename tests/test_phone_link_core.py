@@ -508,6 +508,19 @@ def test_source_rate_limit_before_authentication() -> None:
     assert link.send(b"garbage", peer="10.9.9.8").reason is Reason.MALFORMED_JSON
 
 
+def test_junk_from_the_phones_own_address_does_not_starve_the_phone() -> None:
+    """UDP source addresses are spoofed at will: a flood of junk "from" the paired phone's
+    address exhausts that address's limit, and the phone's authentic frames still pass."""
+    link = Link(PhoneLinkSettings(source_rate_hz=5.0, source_burst=10.0), latency_s=0.0)
+    link.pair()
+    phone = "10.0.0.2"  # the address Link sends the phone's frames from
+    junk = [link.send(b"junk", peer=phone).reason for _ in range(40)]
+    assert junk.count(Reason.RATE_LIMITED) >= 30
+    for _ in range(5):
+        assert link.send(signed_message(link, **imu_fields(link)), peer=phone).accepted
+    assert link.send(b"junk", peer=phone).reason is Reason.RATE_LIMITED
+
+
 def test_udp_refusals_to_unauthenticated_senders_are_rate_limited() -> None:
     clock = FakeClock()
     core = PhoneLinkCore(PhoneLinkSettings(reject_reply_rate_hz=5.0), lambda m: True, clock=clock)

@@ -85,7 +85,10 @@ class PhoneLinkSettings(Section):
         600.0,
         gt=0.0,
         le=100_000.0,
-        description="Messages per second from one address before authentication.",
+        description=(
+            "Frames per second from one address; beyond it, frames failing authentication "
+            "are refused as rate_limited (authentic ones are limited per session)."
+        ),
     )
     source_burst: float = Field(
         300.0, ge=1.0, le=100_000.0, description="Burst size of the per-address rate limit."

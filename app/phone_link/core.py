@@ -382,9 +382,18 @@ class PhoneLinkCore:
     def _handle(
         self, data: bytes | str, transport: Transport, peer: str, reply_to: object, now: float
     ) -> FrameResult:
-        if not self._sources.allow(peer, now):
-            raise _RefusedError(Reason.RATE_LIMITED, "too many frames from this address")
-        text = self._authenticate(data, now)
+        # The per-address limit refuses only frames that fail authentication: a UDP source
+        # address is trivially spoofed, and junk sent "from" the phone's address must not
+        # starve the phone's authentic frames (those are limited per session below).
+        within_limit = self._sources.allow(peer, now)
+        try:
+            text = self._authenticate(data, now)
+        except _RefusedError:
+            if within_limit:
+                raise
+            raise _RefusedError(
+                Reason.RATE_LIMITED, "too many unauthenticated frames from this address"
+            ) from None
         try:
             msg = CLIENT_MESSAGE.validate_json(text)
         except ValidationError as exc:
