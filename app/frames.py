@@ -110,7 +110,7 @@ def tilt_to_road_rad(
     """
     if v_road_ned_m_s is None:
         return tilt_rad_of(R_ned_from_body_)
-    vn, ve, vd = (float(x) for x in v_road_ned_m_s)
+    vn, ve, vd = np.asarray(v_road_ned_m_s, dtype=float).tolist()
     v_h = math.hypot(vn, ve)
     if not (math.isfinite(v_h) and math.isfinite(vd)) or v_h < min_speed_m_s:
         return tilt_rad_of(R_ned_from_body_)
@@ -185,7 +185,7 @@ along the gimbal's y (right), image y along the gimbal's z (down)."""
 
 def R_ned_from_gimbal_cam(roll_rad: float, pitch_rad: float, yaw_rad: float) -> FloatArray:
     """R^N_G from the gimbal's Euler ZYX attitude in NED (pitch -pi/2 = looking down)."""
-    return R_ned_from_body(roll_rad, pitch_rad, yaw_rad) @ R_gimbal_from_cam
+    return R_ned_from_body(roll_rad, pitch_rad, yaw_rad).dot(R_gimbal_from_cam)
 
 
 def R_ned_from_bottom_cam(R_ned_from_body_: FloatArray) -> FloatArray:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import operator
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
@@ -142,26 +143,42 @@ class MissionInputs:
     cut_gate_open: bool = True
     tilt_rad: float | None = None
 
+    def _replace(self, changes: dict[str, object]) -> MissionInputs:
+        """``dataclasses.replace`` without its per-call field introspection: a copy is made
+        per mission tick (the lockstep simulator's hot path)."""
+        values = list(_input_values(self))
+        for name, value in changes.items():
+            values[_INPUT_INDEX[name]] = value
+        return MissionInputs(*values)
+
     def _with_relative(
-        self, height_m: float, distance_m: float, error_m: float, speed_m_s: float
+        self,
+        height_m: float,
+        distance_m: float,
+        error_m: float,
+        speed_m_s: float,
+        more: dict[str, object] | None = None,
     ) -> MissionInputs:
-        values = (height_m, distance_m, error_m, speed_m_s)
-        if not all(math.isfinite(v) for v in values):
-            return dataclasses.replace(
-                self,
-                height_above_pad_m=None,
-                distance_to_pad_m=None,
-                horizontal_error_m=None,
-                rel_speed_m_s=None,
-                estimate_valid=False,
-            )
-        return dataclasses.replace(
-            self,
-            height_above_pad_m=height_m,
-            distance_to_pad_m=distance_m,
-            horizontal_error_m=error_m,
-            rel_speed_m_s=speed_m_s,
-        )
+        """A copy with the pad-relative fields (None and ``estimate_valid`` False when one
+        is not finite) and the fields in ``more``, in one copy."""
+        changes = {} if more is None else more
+        if (
+            math.isfinite(height_m)
+            and math.isfinite(distance_m)
+            and math.isfinite(error_m)
+            and math.isfinite(speed_m_s)
+        ):
+            changes["height_above_pad_m"] = height_m
+            changes["distance_to_pad_m"] = distance_m
+            changes["horizontal_error_m"] = error_m
+            changes["rel_speed_m_s"] = speed_m_s
+        else:
+            changes["height_above_pad_m"] = None
+            changes["distance_to_pad_m"] = None
+            changes["horizontal_error_m"] = None
+            changes["rel_speed_m_s"] = None
+            changes["estimate_valid"] = False
+        return self._replace(changes)
 
     def with_estimate(self, est: Estimate) -> MissionInputs:
         """A copy with the pad-relative fields computed from a filter estimate."""
@@ -177,11 +194,21 @@ class MissionInputs:
 
     def with_guidance(self, out: GuidanceOutput) -> MissionInputs:
         """A copy with the pad-relative fields taken from a guidance tick."""
-        i = self._with_relative(
-            out.height_above_pad_m, out.distance_m, out.horizontal_error_m, out.rel_speed_h_m_s
+        more: dict[str, object] = {"cut_gate_open": out.cut_gate_open}
+        if not out.estimate_valid:
+            more["estimate_valid"] = False
+        return self._with_relative(
+            out.height_above_pad_m,
+            out.distance_m,
+            out.horizontal_error_m,
+            out.rel_speed_h_m_s,
+            more,
         )
-        i = dataclasses.replace(i, cut_gate_open=out.cut_gate_open)
-        return i if out.estimate_valid else dataclasses.replace(i, estimate_valid=False)
+
+
+_INPUT_FIELDS = tuple(f.name for f in dataclasses.fields(MissionInputs))
+_INPUT_INDEX = {name: i for i, name in enumerate(_INPUT_FIELDS)}
+_input_values = operator.attrgetter(*_INPUT_FIELDS)
 
 
 @dataclass(frozen=True, slots=True)
@@ -675,6 +702,9 @@ class MissionMachine:
         self.guidance = guidance
         self.transitions = transitions
         self.context = MissionContext()
+        # The rows from each source state, in table order (instead of scanning the whole
+        # table every step); filled on first use of a state.
+        self._rows_from: dict[MissionState, tuple[Transition, ...]] = {}
 
     @property
     def state(self) -> MissionState:
@@ -693,12 +723,22 @@ class MissionMachine:
             stable_since = inputs.t_s if stable_since is None else stable_since
         else:
             stable_since = None
-        ctx = dataclasses.replace(self.context, stable_since_t_s=stable_since)
-        sit = Situation(inputs, ctx, self.settings, self.guidance)
+        ctx = self.context
+        if stable_since != ctx.stable_since_t_s:
+            ctx = dataclasses.replace(ctx, stable_since_t_s=stable_since)
+            sit = Situation(inputs, ctx, self.settings, self.guidance)
+        else:
+            sit = sit0
         previous = ctx.state
-        fired = next(
-            (tr for tr in self.transitions if previous in tr.sources and tr.guard(sit)), None
-        )
+        rows = self._rows_from.get(previous)
+        if rows is None:
+            rows = tuple(tr for tr in self.transitions if previous in tr.sources)
+            self._rows_from[previous] = rows
+        fired: Transition | None = None
+        for tr in rows:
+            if tr.guard(sit):
+                fired = tr
+                break
         if fired is not None:
             ctx = self._enter(ctx, fired, inputs)
         self.context = ctx

@@ -24,6 +24,7 @@ from app.frames import FloatArray, euler_from_R_ned_from_body, tilt_to_road_rad
 from app.guidance.attitude import attitude_from_accel, thrust_from_accel
 from app.guidance.controller import GuidanceController, GuidanceMode, GuidanceOutput
 from app.measurements import (
+    CameraId,
     InsMeasurement,
     Measurement,
     TagDetection,
@@ -289,7 +290,7 @@ def run_trial(
     dt_gd = n_gd * world.dt_s
     lever_g = world.gimbal_camera.lever_arm_body_m
     target_speed = scenario.car.target_speed_m_s
-    states = list(MissionState)
+    state_index = {st: float(i) for i, st in enumerate(MissionState)}
     rendezvous = scenario.kind == "rendezvous"
     window_start = deadline - scenario.rendezvous.final_window_s
 
@@ -335,7 +336,8 @@ def run_trial(
                     status = est.fuse(m)
                     if was_ready:
                         consistency.record(t, _kind(m), not bool(getattr(status, "fused", True)))
-                ready = bool(est.initialized)
+                if not ready:  # (once initialized, the filter stays so: its counts only grow)
+                    ready = bool(est.initialized)
             if ready:
                 est.predict(t)
                 e_stale = True
@@ -365,7 +367,7 @@ def run_trial(
         # ---- gimbal pointing: at the estimated pad (the tag when seen, else the LOS).
         if step % n_gb == 0 and e is not None:
             R_nb = world.truth.R_ned_from_body
-            world.gimbal.point(e.p_a_ned_m - (e.p_m_ned_m + R_nb @ lever_g))
+            world.gimbal.point(e.p_a_ned_m - (e.p_m_ned_m + R_nb.dot(lever_g)))
 
         # ---- the mission machine.
         if step % n_ms == 0:
@@ -429,8 +431,8 @@ def run_trial(
             ef = er = eh = math.nan
             if e is not None:
                 c, s_ = math.cos(world.car_state.heading_rad), math.sin(world.car_state.heading_rad)
-                u = e.p_rel_ned_m
-                ef, er, eh = -(c * u[0] + s_ * u[1]), -(-s_ * u[0] + c * u[1]), float(u[2])
+                u0, u1, eh = e.p_rel_ned_m.tolist()
+                ef, er = -(c * u0 + s_ * u1), -(-s_ * u0 + c * u1)
             trace_rows.append(
                 [
                     t,
@@ -443,7 +445,7 @@ def run_trial(
                     math.degrees(roll),
                     math.degrees(pitch),
                     world.car_state.speed_m_s,
-                    float(states.index(state)),
+                    state_index[state],
                     math.nan if out is None else out.setpoint.thrust,
                     math.nan if tag_age is None else tag_age,
                     float(world.gimbal_camera.detections),
@@ -511,10 +513,14 @@ def pad_tags_of(settings: Settings) -> tuple[PadTagGeometry, ...]:
     return tuple(PadTagGeometry(t.tag_id, t.size_m, t.x_m, t.y_m) for t in settings.camera.pad.tags)
 
 
+_CAMERA_SOURCE = {c: f"camera_{c.value}" for c in CameraId}
+
+
 def _kind(m: Measurement) -> str:
     """Source name for the consistency monitor (as app/tasks/estimator.py names them)."""
     if isinstance(m, TagDetection):
-        return f"camera_{m.camera.value}"
+        name = _CAMERA_SOURCE.get(m.camera)
+        return f"camera_{m.camera.value}" if name is None else name
     return type(m).__name__
 
 

@@ -15,6 +15,8 @@ import math
 from dataclasses import dataclass
 from enum import StrEnum
 
+import numpy as np
+
 from app.frames import FloatArray
 from sim.road import CarState
 from sim.scenario import CarSpec, PadSpec, RendezvousSpec
@@ -54,9 +56,8 @@ class PadPoint:
 
 def to_pad_frame(p_ned_m: FloatArray, car: CarState, road_slope: float = 0.0) -> PadPoint:
     """Express a NED point in the pad frame; ``road_slope`` is dh/ds of the road there."""
-    dn = float(p_ned_m[0] - car.p_ned_m[0])
-    de = float(p_ned_m[1] - car.p_ned_m[1])
-    dd = float(p_ned_m[2] - car.p_ned_m[2])
+    (pn, pe, pd), (an, ae, ad) = np.asarray(p_ned_m, float).tolist(), car.p_ned_m.tolist()
+    dn, de, dd = pn - an, pe - ae, pd - ad
     c, s = math.cos(car.heading_rad), math.sin(car.heading_rad)
     fwd = c * dn + s * de
     right = -s * dn + c * de

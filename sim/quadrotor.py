@@ -182,7 +182,7 @@ class Quadrotor:
         R = s.R_ned_from_body
         if s.motors_on:
             # Attitude: first-order tracking of the rotation error, rate limited per axis.
-            (e00, e01, e02), (e10, e11, e12), (e20, e21, e22) = (R.T @ self._R_cmd).tolist()
+            (e00, e01, e02), (e10, e11, e12), (e20, e21, e22) = R.T.dot(self._R_cmd).tolist()
             wx, wy, wz = _rot_log_scalar(e00, e01, e02, e10, e11, e12, e20, e21, e22)
             inv_tau = 1.0 / max(af.attitude_time_constant_s, 1e-3)
             lim = self.max_rate_rad_s
@@ -190,7 +190,7 @@ class Quadrotor:
             wy = min(lim, max(-lim, wy * inv_tau))
             wz = min(lim, max(-lim, wz * inv_tau))
             s.omega_body_rad_s = np.array([wx, wy, wz])
-            R = R @ rot_exp_xyz(wx * dt_s, wy * dt_s, wz * dt_s)
+            R = R.dot(rot_exp_xyz(wx * dt_s, wy * dt_s, wz * dt_s))
             s.R_ned_from_body = R
             t_target = self._thrust_cmd * self.thrust_max_n
         else:
@@ -209,7 +209,7 @@ class Quadrotor:
         kd = af.drag_kd_kg_per_m
         m = self.mass_kg
         tz = -s.thrust_n
-        r02, r12, r22 = float(R[0, 2]), float(R[1, 2]), float(R[2, 2])
+        r02, r12, r22 = R[:, 2].tolist()
         ax = (r02 * tz - kd * ax_ * abs(ax_)) / m
         ay = (r12 * tz - kd * ay_ * abs(ay_)) / m
         az = G_M_S2 + (r22 * tz - kd * az_ * abs(az_)) / m

@@ -47,6 +47,11 @@ class Road:
     _starts: list[tuple[float, float, float, float]] = field(
         default_factory=list, init=False, repr=False, compare=False
     )
+    _wave_terms: list[tuple[float, float, float]] = field(
+        default_factory=list, init=False, repr=False, compare=False
+    )
+    """(amplitude, 2 pi / wavelength, phase) of each wave, for :meth:`height` (called every
+    physics step)."""
 
     def __post_init__(self) -> None:
         s, n, e, psi = 0.0, 0.0, 0.0, self.heading0_rad
@@ -57,6 +62,8 @@ class Road:
             n, e, psi = self._advance(n, e, psi, seg, seg.length_m)
             s += seg.length_m
         self._starts.append((s, n, e, psi))
+        for w in self.waves:
+            self._wave_terms.append((w.amplitude_m, 2 * math.pi / w.wavelength_m, w.phase_rad))
 
     @property
     def length_m(self) -> float:
@@ -97,12 +104,12 @@ class Road:
     def height(self, s_m: float) -> tuple[float, float, float]:
         """Road height above the origin h(s) and its derivatives h'(s), h''(s)."""
         h, dh, ddh = self.grade * s_m, self.grade, 0.0
-        for w in self.waves:
-            k = 2 * math.pi / w.wavelength_m
-            arg = k * s_m + w.phase_rad
-            h += w.amplitude_m * math.sin(arg)
-            dh += w.amplitude_m * k * math.cos(arg)
-            ddh -= w.amplitude_m * k * k * math.sin(arg)
+        for a, k, phase in self._wave_terms:
+            arg = k * s_m + phase
+            sin_arg = math.sin(arg)
+            h += a * sin_arg
+            dh += a * k * math.cos(arg)
+            ddh -= a * k * k * sin_arg
         return h, dh, ddh
 
 

@@ -157,24 +157,33 @@ class Ins(Sensor):
         t = truth.t_s
         w = self.flow_weight(truth)
         self.last_flow_weight = w
-        v = truth.v_m_ned_m_s.copy()
+        # On floats, component by component, in the order of the numpy form
+        # p + (bias + sigma_p n), v + sigma_v n, a + sigma_a n (3-vectors: numpy costs more).
+        vx, vy, vz = truth.v_m_ned_m_s.tolist()
         if w > 0.0:
-            v[0] -= w * truth.v_a_ned_m_s[0]
-            v[1] -= w * truth.v_a_ned_m_s[1]
-        p = truth.p_m_ned_m.copy()
-        a = truth.a_m_ned_m_s2.copy()
+            van, vae, _ = truth.v_a_ned_m_s.tolist()
+            vx -= w * van
+            vy -= w * vae
+        px, py, pz = truth.p_m_ned_m.tolist()
+        ax, ay, az = truth.a_m_ned_m_s2.tolist()
         if self.with_noise:
-            n = self.rng.standard_normal(9)
-            p += self._bias.at(t, self.rng) + sp.sigma_p_m * n[0:3]
-            v += sp.sigma_v_m_s * n[3:6]
-            a += sp.sigma_a_m_s2 * n[6:9]
+            n = self.rng.standard_normal(9).tolist()
+            bx, by, bz = self._bias.at(t, self.rng).tolist()
+            sp_, sv, sa = sp.sigma_p_m, sp.sigma_v_m_s, sp.sigma_a_m_s2
+            px, py, pz = px + (bx + sp_ * n[0]), py + (by + sp_ * n[1]), pz + (bz + sp_ * n[2])
+            vx, vy, vz = vx + sv * n[3], vy + sv * n[4], vz + sv * n[5]
+            ax, ay, az = ax + sa * n[6], ay + sa * n[7], az + sa * n[8]
         return InsMeasurement(
-            t_s=t, p_ned_m=p, v_ned_m_s=v, a_ned_m_s2=a, t_arrival_s=t + sp.latency_s
+            t_s=t,
+            p_ned_m=np.array([px, py, pz]),
+            v_ned_m_s=np.array([vx, vy, vz]),
+            a_ned_m_s2=np.array([ax, ay, az]),
+            t_arrival_s=t + sp.latency_s,
         )
 
     def attitude(self, truth: Truth) -> FloatArray:
         """The INS's attitude R^N_B (true attitude with a constant small error)."""
-        return np.asarray(truth.R_ned_from_body @ self.R_body_err)
+        return np.asarray(truth.R_ned_from_body.dot(self.R_body_err))
 
 
 class PhoneGps(Sensor):
@@ -334,6 +343,8 @@ class TagCamera(Sensor):
         self._cos_max_obl = math.cos(math.radians(spec.max_obliquity_deg))
         self._att_sigma_rad = math.radians(spec.attitude_sigma_deg)
         self._pinhole = spec.model == "pinhole"
+        # Farthest detection of each tag (largest first), fixed by the frozen spec.
+        self._tag_max_range_m = tuple(self.max_range_m(t.size_m) for t in self.tags)
         self.detections = 0
         self.misses = 0
 
@@ -362,6 +373,40 @@ class TagCamera(Sensor):
             out.append(uv)
         return np.array(out)
 
+    def _corner_pixels(
+        self, corners_cam_m: list[tuple[float, float, float]]
+    ) -> tuple[list[float], list[float]] | None:
+        """(u, v) pixels of the corners as :meth:`_pixel` gives them (the loop inlined: four
+        corners per tag per frame), or None if one is behind a pinhole camera."""
+        cx, cy, f = self.cx, self.cy, self.f_px
+        us: list[float] = []
+        vs: list[float] = []
+        if self._pinhole:
+            for x, y, z in corners_cam_m:
+                if z <= 1e-6:
+                    return None
+                us.append(cx + f * x / z)
+                vs.append(cy + f * y / z)
+            return us, vs
+        for x, y, z in corners_cam_m:
+            rho = math.sqrt(x * x + y * y)
+            if rho < 1e-12:
+                us.append(cx)
+                vs.append(cy)
+                continue
+            k = f * math.atan2(rho, z) / rho
+            us.append(cx + k * x)
+            vs.append(cy + k * y)
+        return us, vs
+
+    def _in_image(self, us: list[float], vs: list[float]) -> bool:
+        """All corner pixels at least ``edge_margin_px`` inside the image."""
+        sp = self.spec
+        m = sp.edge_margin_px
+        return not (
+            min(us) < m or min(vs) < m or max(us) > sp.width_px - m or max(vs) > sp.height_px - m
+        )
+
     def view(
         self,
         corners_cam_m: list[tuple[float, float, float]],
@@ -376,21 +421,31 @@ class TagCamera(Sensor):
             return TagView(False, "too far", range_m)
         if cos_obliquity < self._cos_max_obl:
             return TagView(False, "oblique", range_m)
-        us: list[float] = []
-        vs: list[float] = []
-        for x, y, z in corners_cam_m:
-            uv = self._pixel(x, y, z)
-            if uv is None:
-                return TagView(False, "behind", range_m)
-            us.append(uv[0])
-            vs.append(uv[1])
+        pixels = self._corner_pixels(corners_cam_m)
+        if pixels is None:
+            return TagView(False, "behind", range_m)
+        us, vs = pixels
         u_min, u_max, v_min, v_max = min(us), max(us), min(vs), max(vs)
         uc, vc = 0.25 * sum(us), 0.25 * sum(vs)
         half_px = 0.5 * max(u_max - u_min, v_max - v_min)
-        m = sp.edge_margin_px
-        if u_min < m or v_min < m or u_max > sp.width_px - m or v_max > sp.height_px - m:
+        if not self._in_image(us, vs):
             return TagView(False, "outside the image", range_m, uc, vc, half_px)
         return TagView(True, "visible", range_m, uc, vc, half_px)
+
+    def _visible(
+        self,
+        corners_cam_m: list[tuple[float, float, float]],
+        range_m: float,
+        cos_obliquity: float,
+    ) -> bool:
+        """``view(...).visible`` without building the :class:`TagView` (sample's hot path)."""
+        sp = self.spec
+        if range_m < sp.min_range_m or range_m > sp.max_range_m:
+            return False
+        if cos_obliquity < self._cos_max_obl:
+            return False
+        pixels = self._corner_pixels(corners_cam_m)
+        return pixels is not None and self._in_image(*pixels)
 
     def _scale(self, tag_size_m: float | None) -> float:
         return 1.0 if tag_size_m is None else tag_size_m / self.spec.tag_size_m
@@ -445,7 +500,7 @@ class TagCamera(Sensor):
         # (the ray runs camera -> pad, so cos(obliquity) = r_down / range).
         if (
             range_m < max(sp.min_range_m, 1e-6)
-            or range_m > self.max_range_m(self.tags[0].size_m) + 1.0
+            or range_m > self._tag_max_range_m[0] + 1.0
             or rd < self._cos_max_obl * range_m
         ):
             self.misses += 1
@@ -453,12 +508,12 @@ class TagCamera(Sensor):
         # Pad centre and the pad's axes (along and across the car) in the camera frame:
         # rows v' R^N_cam = (R^cam_N v)'.
         c, s = math.cos(truth.car_heading_rad), math.sin(truth.car_heading_rad)
-        cam = np.array([[rn, re, rd], [c, s, 0.0], [-s, c, 0.0]]) @ R_ned_from_cam
+        cam = np.array([[rn, re, rd], [c, s, 0.0], [-s, c, 0.0]]).dot(R_ned_from_cam)
         (px, py, pz), (fx, fy, fz), (gx, gy, gz) = cam.tolist()
         rng = self.rng
         found: PadTagGeometry | None = None
         found_range = range_m
-        for tag in self.tags:
+        for tag, tag_max_range_m in zip(self.tags, self._tag_max_range_m, strict=True):
             # The tag's centre and corners: pad centre + x f + y g, edges along f and g.
             tx, ty, tz = (
                 px + tag.x_m * fx + tag.y_m * gx,
@@ -466,7 +521,7 @@ class TagCamera(Sensor):
                 (pz + tag.x_m * fz + tag.y_m * gz),
             )
             r_tag = math.sqrt(tx * tx + ty * ty + tz * tz)
-            if r_tag > self.max_range_m(tag.size_m):
+            if r_tag > tag_max_range_m:
                 continue
             h = tag.size_m / 2.0
             ax, ay, az = h * fx, h * fy, h * fz
@@ -477,7 +532,7 @@ class TagCamera(Sensor):
                 (tx - ax - bx, ty - ay - by, tz - az - bz),
                 (tx - ax + bx, ty - ay + by, tz - az + bz),
             ]
-            if not self.view(corners, r_tag, rd / range_m).visible:
+            if not self._visible(corners, r_tag, rd / range_m):
                 continue
             if self.with_noise and rng.uniform() >= self.detection_probability(r_tag, tag.size_m):
                 continue
@@ -487,8 +542,8 @@ class TagCamera(Sensor):
             self.misses += 1
             return None
         R_reported = R_ned_from_cam
+        lateral, depth = self.sigmas_m(found_range, found.size_m)
         if self.with_noise:
-            lateral, depth = self.sigmas_m(found_range, found.size_m)
             n0, n1, n2 = rng.standard_normal(3).tolist()
             # Isotropic lateral noise, rescaled along the ray u to the depth sigma:
             # p + lateral n + (depth - lateral) (n . u) u.
@@ -507,10 +562,9 @@ class TagCamera(Sensor):
                     if R_cam_err is not None
                     else small_rotation(self._att_sigma_rad * rng.standard_normal(3))
                 )
-                R_reported = R_ned_from_cam @ err
+                R_reported = R_ned_from_cam.dot(err)
         sigma: float | None = None
         if sp.report_sigma:
-            lateral, depth = self.sigmas_m(found_range, found.size_m)
             sigma = max(sp.sigma_floor_m, math.hypot(depth, range_m * self._att_sigma_rad))
         self.detections += 1
         t = truth.t_s
@@ -529,7 +583,7 @@ class TagCamera(Sensor):
 
 def R_ned_from_bottom_cam_of(R_ned_from_body: FloatArray) -> FloatArray:
     """R^N_C of the rigidly mounted bottom camera."""
-    return np.asarray(R_ned_from_body @ R_body_from_bottom_cam)
+    return np.asarray(R_ned_from_body.dot(R_body_from_bottom_cam))
 
 
 class Gimbal:

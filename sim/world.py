@@ -151,10 +151,8 @@ class World:
     def _drone_s_m(self) -> float:
         """Arc length of the road point beside the drone (near the car: along-track offset)."""
         cs = self.car_state
-        d = self.truth.p_m_ned_m - cs.p_ned_m
-        return (
-            cs.s_m + math.cos(cs.heading_rad) * float(d[0]) + math.sin(cs.heading_rad) * float(d[1])
-        )
+        (mn, me, _), (an, ae, _) = self.truth.p_m_ned_m.tolist(), cs.p_ned_m.tolist()
+        return cs.s_m + math.cos(cs.heading_rad) * (mn - an) + math.sin(cs.heading_rad) * (me - ae)
 
     def road_slope(self) -> float:
         """dh/ds of the road under the car."""
@@ -265,24 +263,25 @@ class World:
     def sample_sensors(self, cameras_enabled: bool = True) -> None:
         """Take every sample that is due now and queue it for its arrival time."""
         t = self.t_s
+        # Sensor.due's own test, made here first: most physics steps sample nothing.
+        t_due = t + 1e-9
         tr = self.truth
-        if self.ins.due(t):
+        if t_due >= self.ins.next_t_s and self.ins.due(t):
             self._push(self.ins.sample(tr))
         sc = self.scenario
-        if sc.phone_gps.enabled and self.gps.due(t):
+        if t_due >= self.gps.next_t_s and sc.phone_gps.enabled and self.gps.due(t):
             self._push(self.gps.sample(tr))
-        if sc.phone_imu.enabled and self.imu.due(t):
+        if t_due >= self.imu.next_t_s and sc.phone_imu.enabled and self.imu.due(t):
             self._push(self.imu.sample(tr))
         if not cameras_enabled:
             return
-        if sc.gimbal_camera.enabled and self.gimbal_camera.due(t):
-            self._push(
-                self.gimbal_camera.sample(tr, self.gimbal.R_ned_from_cam, self.ins.attitude(tr))
-            )
-        if sc.bottom_camera.enabled and self.bottom_camera.due(t):
+        gc, bc = self.gimbal_camera, self.bottom_camera
+        if t_due >= gc.next_t_s and sc.gimbal_camera.enabled and gc.due(t):
+            self._push(gc.sample(tr, self.gimbal.R_ned_from_cam, self.ins.attitude(tr)))
+        if t_due >= bc.next_t_s and sc.bottom_camera.enabled and bc.due(t):
             R_nb_ins = self.ins.attitude(tr)
             self._push(
-                self.bottom_camera.sample(
+                bc.sample(
                     tr,
                     R_ned_from_bottom_cam_of(tr.R_ned_from_body),
                     R_nb_ins,

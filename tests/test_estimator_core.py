@@ -184,3 +184,45 @@ def test_chi2_against_scipy() -> None:
         for x in (0.1, 1.0, 7.8, 40.0):
             assert chi2_sf(x, dof) == pytest.approx(stats.chi2.sf(x, dof), rel=1e-9, abs=1e-300)
     assert gate_nis(3.0, 1) == pytest.approx(9.0, rel=1e-9)
+
+
+@pytest.mark.parametrize("k", [6, 7, 8])
+def test_a_replay_fusion_decides_and_updates_bit_for_bit_as_the_first(k: int) -> None:
+    """``fuse(..., innovations=False)`` (a replay) skips the record's innovations and, for
+    rows that each read one state (the INS), the prior-variance check: the decision, the
+    NIS and the state are the same bit for bit, also for covariances that are not positive
+    definite (where a prior variance h P h' + r can be <= 0)."""
+    rng = np.random.default_rng(20 + k)
+    q_b, q_c = np.full(3, 0.01), np.full(3, 0.002)
+    seen = {"ins": 0, "gps": 0, "applied": 0, "refused": 0}
+    for trial in range(300):
+        A = rng.normal(size=(3, k, k))
+        P0 = A @ A.transpose(0, 2, 1) + 0.1 * np.eye(k)
+        if trial % 3 == 0:
+            P0[int(rng.integers(3))] -= rng.uniform(0.0, 30.0) * np.eye(k)
+        x0 = rng.normal(size=(3, k))
+        obs = _random_obs(rng, 0.0)
+        first = BlockKalman(k, 4.0, 1.0, q_b, 0.0, x0, P0, q_c_axes=q_c)
+        replay = BlockKalman(k, 4.0, 1.0, q_b, 0.0, x0, P0, q_c_axes=q_c)
+        gate = gate_nis(5.0, obs.dof)
+        a, b = first.fuse(obs, gate), replay.fuse(obs, gate, innovations=False)
+        assert a.applied == b.applied and a.dof == b.dof == obs.dof
+        assert np.array_equal([a.nis], [b.nis], equal_nan=True)
+        assert np.array_equal(first.snapshot()[1], replay.snapshot()[1])
+        if len(obs.rows) > 1:
+            seen["ins" if obs.rows[0].blocks == ROWS["ins"][0] else "gps"] += 1
+        seen["applied" if a.applied else "refused"] += 1
+    assert min(seen.values()) > 10, seen
+
+
+def test_full_state_scatters_the_axes_into_the_papers_layout() -> None:
+    rng = np.random.default_rng(5)
+    for k in (6, 7, 8):
+        A = rng.normal(size=(3, k, k))
+        P0 = A @ A.transpose(0, 2, 1)
+        x0 = rng.normal(size=(3, k))
+        bk = BlockKalman(k, 4.0, 1.0, np.zeros(3), 0.0, x0, P0)
+        x, P = bk.full()
+        x_ref, P_ref = axes_to_full(x0, P0)
+        assert np.array_equal(x, x_ref) and np.array_equal(P, P_ref)
+        assert x.flags.c_contiguous and P.flags.c_contiguous and P.flags.writeable

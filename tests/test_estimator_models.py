@@ -175,3 +175,23 @@ def test_filter_status_innovation_equals_the_model_functions(settings: Estimator
     # the tag (3 m away) contradicts the GPS (125 m away): compared, then refused by the gate
     cam = est.last_status(MeasurementKind.CAMERA_GIMBAL)
     assert cam is not None and not cam.fused and cam.test_ratio > 1.0
+
+
+def test_constant_variances_are_shared_read_only_arrays() -> None:
+    """The INS and phone IMU rows share one read-only variance array per value (full3)."""
+    from app.estimator.models.ins import ins_observation
+    from app.estimator.models.phone_imu import phone_imu_observation
+    from app.estimator.observation import full3
+
+    s = EstimatorSettings()
+    m = InsMeasurement(1.0, np.zeros(3), np.ones(3), np.zeros(3))
+    a, b = ins_observation(m, s, FlightPhase.APPROACH), ins_observation(m, s, FlightPhase.LANDING)
+    assert a.rows[0].var is b.rows[0].var  # the position sigma does not depend on the phase
+    assert np.array_equal(a.rows[1].var, np.full(3, s.ins_sigma_v_approach_m_s**2))
+    assert np.array_equal(b.rows[1].var, np.full(3, s.ins_sigma_v_landing_m_s**2))
+    imu = phone_imu_observation(PhoneImuSample(1.0, np.zeros(3)), s)
+    assert np.array_equal(imu.rows[0].var, np.full(3, s.phone_imu_sigma_m_s2**2))
+    with pytest.raises(ValueError):
+        a.rows[0].var[0] = 1.0
+    nan = full3(math.nan)
+    assert np.isnan(nan).all() and nan.flags.writeable  # NaN is not cached

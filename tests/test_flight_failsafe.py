@@ -111,6 +111,28 @@ def test_consistency_window_forgets_old_rejections() -> None:
     assert cm.fraction_rejected(6.0, "ins") == (50, 0.0)
 
 
+def test_consistency_running_counts_match_a_recount_of_the_window() -> None:
+    """The monitor keeps running counts; they equal a recount of the sliding window."""
+    s = FailsafeSettings(inconsistency_window_s=0.5, inconsistency_min_updates=10_000)
+    cm = ConsistencyMonitor(s)
+    rng = np.random.default_rng(7)
+    log: dict[str, list[tuple[float, bool]]] = {"ins": [], "camera_gimbal": []}
+    t, checked = 0.0, 0
+    for _ in range(3000):
+        t += float(rng.exponential(0.01))
+        source = "ins" if rng.uniform() < 0.6 else "camera_gimbal"
+        rejected = bool(rng.uniform() < 0.3)
+        cm.record(t, source, rejected)
+        log[source].append((t, rejected))
+        if rng.uniform() < 0.2:
+            for name, entries in log.items():
+                window = [r for (ti, r) in entries if ti >= t - 0.5]
+                expected = (len(window), sum(window) / len(window) if window else 0.0)
+                assert cm.fraction_rejected(t, name) == expected
+                checked += 1
+    assert checked > 500 and cm.update(t) is None
+
+
 def test_link_monitor_on_silence_and_disconnect() -> None:
     lm = LinkMonitor(FailsafeSettings(link_lost_s=1.0))
     assert lm.update(10.0, 9.5, True) is None

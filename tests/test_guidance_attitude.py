@@ -87,6 +87,20 @@ def test_attitude_reproduces_the_requested_acceleration_for_any_yaw() -> None:
         np.testing.assert_allclose(c.a_h_flown_ned_m_s2, a, atol=1e-12)
 
 
+def test_attitude_drag_terms_are_drag_force_n_bit_for_bit() -> None:
+    """attitude_from_accel forms k_d v|v| on floats; drag_force_n's numbers, bit for bit."""
+    rng = np.random.default_rng(6)
+    for _ in range(500):
+        a_h, vel = rng.normal(0.0, 3.0, 3), rng.normal(0.0, 15.0, 3)
+        att = attitude_from_accel(a_h, vel, float(rng.uniform(-3, 3)), M, KD, MAX_TILT)
+        if att.tilt_limited:
+            continue
+        drag = drag_force_n(vel, KD)
+        f_n, f_e = M * float(a_h[0]) + float(drag[0]), M * float(a_h[1]) + float(drag[1])
+        flown = [(f_n - float(drag[0])) / M, (f_e - float(drag[1])) / M, 0.0]
+        assert att.a_h_flown_ned_m_s2.tolist() == flown
+
+
 def test_tilt_limit_is_exact_and_keeps_direction() -> None:
     c = attitude_from_accel(v(15, 15, 0), v(0, 0, 0), 0.3, M, KD, MAX_TILT)
     assert c.tilt_limited

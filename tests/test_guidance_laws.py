@@ -91,6 +91,16 @@ def test_pid_accel_hand_case() -> None:
     np.testing.assert_allclose(a, v(3.7, 1.0, 0.0), atol=1e-12)
 
 
+def test_pid_accel_is_the_numpy_expression_bit_for_bit() -> None:
+    """pid_accel works on floats: the same products and sums as the vector form."""
+    rng = np.random.default_rng(4)
+    for _ in range(500):
+        u, i, d = rng.normal(0.0, 10.0, (3, 3))
+        kp, ki, kd = rng.uniform(0.0, 3.0, 3)
+        expected = horizontal(kp * u + ki * i + kd * d)
+        assert np.array_equal(pid_accel(u, d, i, kp, ki, kd), expected)
+
+
 def test_saturate_keeps_direction() -> None:
     np.testing.assert_allclose(saturate(v(3, 4, 0), 2.5), v(1.5, 2.0, 0))
     np.testing.assert_allclose(saturate(v(3, 4, 0), 6.0), v(3, 4, 0))
@@ -128,3 +138,18 @@ def test_slew_trapezoid_respects_rate_and_acceleration() -> None:
 def test_heading_of() -> None:
     assert heading_of(v(0, 5, 0)) == pytest.approx(math.pi / 2)
     assert heading_of(v(-1, 0, 0)) == pytest.approx(math.pi)
+
+
+def test_pn_and_los_rate_are_the_numpy_expressions_bit_for_bit() -> None:
+    """los_rate and pn_accel form the cross products on floats: np.cross's numbers."""
+    rng = np.random.default_rng(8)
+    for _ in range(500):
+        u, u_dot = rng.normal(0.0, 30.0, 3), rng.normal(0.0, 10.0, 3)
+        lam = float(rng.uniform(1.0, 5.0))
+        uu = float(np.dot(u, u))
+        assert np.array_equal(los_rate(u, u_dot), np.cross(u, u_dot) / uu)
+        uh, udh = horizontal(u), horizontal(u_dot)
+        n = float(np.linalg.norm(uh))
+        omega = np.cross(uh, udh) / float(np.dot(uh, uh))
+        expected = horizontal(-lam * float(np.linalg.norm(udh)) * np.cross(uh / n, omega))
+        assert np.array_equal(pn_accel(u, u_dot, lam), expected)

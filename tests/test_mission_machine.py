@@ -468,6 +468,36 @@ def test_non_finite_estimates_and_guidance_outputs_give_no_pad_relative_values(b
     assert k.estimate_valid and k.height_above_pad_m == pytest.approx(3.0)
 
 
+def test_guidance_and_estimate_copies_equal_dataclasses_replace() -> None:
+    """MissionInputs copies itself without dataclasses.replace: every field carries over."""
+    base = inputs(tilt_rad=0.05, tag_age_s=0.2, phone_age_s=0.7, guidance_stalled=True)
+    x = np.zeros(N_PAPER_STATES)
+    x[0:3], x[9:12], x[12:15] = [1.0, 2.0, -5.0], [4.0, 6.0, -1.5], [3.0, -4.0, 0.0]
+    est = Estimate(T0, x, np.eye(N_PAPER_STATES))
+    ctl = GuidanceController(GS, AirframeSettings())
+    out = ctl.update(T0, est, GuidanceMode.TRACK, tag_age_s=0.1)
+    assert base.with_guidance(out) == dataclasses.replace(
+        base,
+        height_above_pad_m=out.height_above_pad_m,
+        distance_to_pad_m=out.distance_m,
+        horizontal_error_m=out.horizontal_error_m,
+        rel_speed_m_s=out.rel_speed_h_m_s,
+        cut_gate_open=out.cut_gate_open,
+    )
+    invalid = dataclasses.replace(out, estimate_valid=False)  # finite numbers, flagged invalid
+    assert base.with_guidance(invalid) == dataclasses.replace(
+        base.with_guidance(out), estimate_valid=False
+    )
+    u = est.p_rel_ned_m
+    assert base.with_estimate(est) == dataclasses.replace(
+        base,
+        height_above_pad_m=float(u[2]),
+        distance_to_pad_m=float(np.linalg.norm(u)),
+        horizontal_error_m=5.0,
+        rel_speed_m_s=5.0,
+    )
+
+
 def test_link_loss_has_priority_over_everything() -> None:
     _, step = _run_case(
         S.DESCENT, {}, dict(link_ok=False, tag_age_s=None, estimator_healthy=False, armed=False)

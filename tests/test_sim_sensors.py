@@ -317,6 +317,28 @@ def test_camera_visibility_rules() -> None:
     assert not seen((0.0, 0.0, -2.0), rpy=(0.0, math.radians(100.0), 0.0))  # looking away
 
 
+@pytest.mark.parametrize("spec", [BOTTOM, GIMBAL], ids=["fisheye", "pinhole"])
+def test_sample_visibility_agrees_with_view(spec: CameraSpec) -> None:
+    """sample() decides visibility without building a TagView: the same answer as view(),
+    whose pixels are :meth:`TagCamera.project`'s."""
+    cam = TagCamera(spec, CameraId.BOTTOM, np.random.default_rng(0), with_noise=False)
+    rng = np.random.default_rng(11)
+    answers = set()
+    for _ in range(2000):
+        centre = rng.normal(0.0, 1.0, 3) + np.array([0.0, 0.0, rng.uniform(-0.5, 6.0)])
+        corners = [tuple(centre + rng.normal(0.0, 0.3, 3)) for _ in range(4)]
+        range_m = float(np.linalg.norm(centre))
+        cos_obl = float(rng.uniform(0.0, 1.0))
+        view = cam.view(corners, range_m, cos_obl)
+        assert cam._visible(corners, range_m, cos_obl) is view.visible
+        answers.add(view.reason)
+        if view.reason in ("visible", "outside the image"):
+            uv = cam.project(np.array(corners))
+            assert uv is not None
+            assert view.u_px == 0.25 * sum(uv[:, 0]) and view.v_px == 0.25 * sum(uv[:, 1])
+    assert {"visible", "outside the image", "oblique"} <= answers, answers
+
+
 def test_pinhole_field_of_view_edge() -> None:
     spec = CameraSpec(
         fov_deg=90.0, width_px=400, height_px=400, edge_margin_px=0.0, lever_arm_body_m=(0, 0, 0)

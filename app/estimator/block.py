@@ -26,14 +26,14 @@ from typing import NamedTuple
 import numpy as np
 
 from app.estimator.observation import Observation, Row
-from app.estimator.process import F_axis, Q_axis, full_index
+from app.estimator.process import F_axis, Q_axis
 from app.frames import FloatArray
 
 _DT_KEY_S = 1e-9
 _CACHE_MAX = 512
 # numpy's 2-D dot with out= is the cheapest product call for these sizes (~0.3 us less
-# than matmul); the ufuncs are bound once to skip attribute lookups in the hot path
-_dot = np.dot
+# than matmul), as the array method (np.dot adds ~0.1 us of __array_function__ dispatch);
+# the ufuncs are bound once to skip attribute lookups in the hot path
 _add, _sub, _mul, _div = np.add, np.subtract, np.multiply, np.divide
 
 
@@ -92,8 +92,10 @@ class BlockKalman:
         self._plan_by_id: dict[
             int, tuple[tuple[tuple[int, float], ...], tuple[FloatArray, FloatArray]]
         ] = {}
-        self._rows, self._cols = full_index(k)
-        self._multi_cache: dict[tuple[tuple[tuple[int, float], ...], ...], FloatArray] = {}
+        self._multi_cache: dict[
+            tuple[tuple[tuple[int, float], ...], ...],
+            tuple[FloatArray, tuple[FloatArray, ...], bool],
+        ] = {}
         # Work buffers and fixed views into them: numpy call overhead, not arithmetic, is
         # what an 18-state filter costs, so nothing here is sliced or allocated per update.
         self._ge = np.zeros((3, k + 2))
@@ -133,10 +135,14 @@ class BlockKalman:
 
     def full(self) -> tuple[FloatArray, FloatArray]:
         """The paper's layout: x (3k,), P (3k, 3k) with zero cross-axis covariance."""
-        k = self.k
-        x = self._A[:, :k, k].T.reshape(3 * k).copy()
-        P = np.zeros((3 * k, 3 * k))
-        P[self._rows, self._cols] = self._A[:, :k, :k].ravel()
+        k, n = self.k, 3 * self.k
+        x = self._A[:, :k, k].T.reshape(n).copy()
+        P = np.zeros((n, n))
+        # P[3 i + a, 3 j + a] = P_axes[a, i, j]: a strided (3, k, k) view of P, one copy
+        it = P.itemsize
+        np.ndarray((3, k, k), P.dtype, P, 0, ((n + 1) * it, 3 * n * it, 3 * it))[...] = self._A[
+            :, :k, :k
+        ]
         return x, P
 
     def snapshot(self) -> tuple[float, FloatArray]:
@@ -197,7 +203,7 @@ class BlockKalman:
             self._last_dt = dt
         # x = F x,  P = F P F' + Q   (as A = Fa A Fa' + diag(Q, 0))
         spare = self._spare
-        _dot(self._z, mt, spare)
+        self._z.dot(mt, spare)
         _add(spare, q, spare)
         self._z, self._spare = spare, self._z
         self._A, self._A_spare = self._A_spare, self._A
@@ -238,29 +244,21 @@ class BlockKalman:
         self._last_blocks, self._last_plan = blocks, plan
         return plan
 
-    def _row(self, z: FloatArray, row: Row) -> None:
-        """For the stacked state ``z`` (3, L) fill the work buffers:
-        g = [h P, h x - z] (3, k+1), s = h P h' + r (3,), D = g g'/s (3, k+1, k+1)."""
-        G, _ = self._plan(row)
-        # [h P, h x, h P h'] = vec(A) G_h
-        _dot(z, G, self._ge)
-        # g_k = h x - z = -y
-        np.subtract(self._hx, row.z, out=self._hx)
-        # s = h P h' + r
-        np.add(self._s, row.var, out=self._s)
-        # D = g g' / s  (formed as (g_i g_j) / s: exactly symmetric)
-        np.multiply(self._g_col, self._g_row, out=self._D)
-        np.divide(self._D, self._s_b, out=self._D)
+    def fuse(self, obs: Observation, max_nis: float | None, innovations: bool = True) -> Fusion:
+        """Fuse ``obs`` now unless its NIS exceeds ``max_nis`` (None: no gate).
 
-    def fuse(self, obs: Observation, max_nis: float | None) -> Fusion:
-        """Fuse ``obs`` now unless its NIS exceeds ``max_nis`` (None: no gate)."""
+        ``innovations=False`` (a replay, whose record is kept from the first fusion) leaves
+        ``y`` and ``s`` of the result empty for a several-row ``obs``; the decision and the
+        state are the same."""
         rows = obs.rows
         if len(rows) == 1:
             row = rows[0]
             G = self._last_plan[0] if row.blocks is self._last_blocks else self._plan(row)[0]
             ge, hx, sv_, D, g_col, g_row, s_b, tail = self._bufs
-            # (the body of _row, inlined: this is the filter's hottest path)
-            _dot(self._z, G, ge)
+            # The update of the module docstring (inlined: this is the filter's hottest path):
+            # [h P, h x, h P h'] = vec(A) G_h, then g = [h P, h x - z], s = h P h' + r,
+            # D = g g'/s formed as (g_i g_j)/s (exactly symmetric).
+            self._z.dot(G, ge)
             _sub(hx, row.z, hx)
             _add(sv_, row.var, sv_)
             _mul(g_col, g_row, D)
@@ -284,42 +282,84 @@ class BlockKalman:
         # a copy (for diagonal R this equals the joint update, and the sequential NIS add up
         # to the joint y' S^-1 y), committed only if the whole measurement passes the gate.
         k = self.k
-        # prior [h P, h x, h P h'] of every row in one product
-        ge = self._z @ self._multi_plan(rows)  # (3, rows * (k+2))
-        prior = ge.reshape(3, len(rows), k + 2)[:, :, k:].transpose(1, 0, 2).tolist()
+        G_all, G_rows, unit = self._multi_plan(rows)
         y: list[float] = []
         sv: list[float] = []
-        for r, row in enumerate(rows):
-            zr, vr = row.z.tolist(), row.var.tolist()
-            for i in range(3):
-                if row.measured[i]:
-                    y.append(zr[i] - prior[r][i][0])
-                    sv.append(prior[r][i][1] + vr[i])
-        np.copyto(self._spare, self._z)
+        ok = True
+        if innovations:
+            # prior [h P, h x, h P h'] of every row in one product
+            ge_all = self._z.dot(G_all)  # (3, rows * (k+2))
+            prior = ge_all.reshape(3, len(rows), k + 2)[:, :, k:].transpose(1, 0, 2).tolist()
+            for row, ((hx0, hh0), (hx1, hh1), (hx2, hh2)) in zip(rows, prior, strict=True):
+                (z0, z1, z2), (v0, v1, v2) = row.z.tolist(), row.var.tolist()
+                m = row.measured
+                if m[0] and m[1] and m[2]:
+                    y += (z0 - hx0, z1 - hx1, z2 - hx2)
+                    sv += (hh0 + v0, hh1 + v1, hh2 + v2)
+                    continue
+                for mi, zi, hxi, hhi, vi in zip(
+                    m, (z0, z1, z2), (hx0, hx1, hx2), (hh0, hh1, hh2), (v0, v1, v2), strict=True
+                ):
+                    if mi:
+                        y.append(zi - hxi)
+                        sv.append(hhi + vi)
+            ok = all(v > 0.0 for v in sv)
+        elif not unit:
+            # only the sign of each measured prior variance h P h' + r (as sv above). Rows
+            # that each read one state (h = e_j: the INS) need no check: their prior h P h'
+            # is the diagonal entry P_jj, which each rank-1 update before them can only
+            # lower (P_jj - g_j^2 / s with s > 0, rounded), so the sequential check below
+            # refuses whenever this one would.
+            ge_all = self._z.dot(G_all)
+            for row, (h0, h1, h2) in zip(rows, ge_all[:, k + 1 :: k + 2].T.tolist(), strict=True):
+                (v0, v1, v2), m = row.var.tolist(), row.measured
+                if (
+                    (m[0] and not h0 + v0 > 0.0)
+                    or (m[1] and not h1 + v1 > 0.0)
+                    or (m[2] and not h2 + v2 > 0.0)
+                ):
+                    ok = False
+                    break
+        spare = self._spare
+        spare[...] = self._z
         A = self._A_spare
+        ge, hx, sv_, D, g_col, g_row, s_b, tail = self._bufs
         nis = 0.0
-        ok = all(v > 0.0 for v in sv)
-        for row in rows:
-            self._row(self._spare, row)
-            for e, s_ in self._tail.tolist():
-                ok = ok and s_ > 0.0
-                nis += e * e / s_ if s_ > 0.0 else math.inf
+        for row, G in zip(rows, G_rows, strict=True):
+            # the same update as the single row above, on the copy
+            spare.dot(G, ge)
+            _sub(hx, row.z, hx)
+            _add(sv_, row.var, sv_)
+            _mul(g_col, g_row, D)
+            _div(D, s_b, D)
+            (e0, s0), (e1, s1), (e2, s2) = tail.tolist()
+            ok = ok and s0 > 0.0 and s1 > 0.0 and s2 > 0.0
+            nis += e0 * e0 / s0 if s0 > 0.0 else math.inf
+            nis += e1 * e1 / s1 if s1 > 0.0 else math.inf
+            nis += e2 * e2 / s2 if s2 > 0.0 else math.inf
             # x = x + K y,  P = P - g g'/s  (row by row: the joint update for diagonal R)
-            np.subtract(A, self._D, out=A)
+            _sub(A, D, A)
         ok = ok and math.isfinite(nis)
         applied = ok and (max_nis is None or nis <= max_nis)
         if applied:
             self._z, self._spare = self._spare, self._z
             self._A, self._A_spare = self._A_spare, self._A
-        return Fusion(applied, nis, tuple(y), tuple(sv), len(y))
+        return Fusion(applied, nis, tuple(y), tuple(sv), len(y) if innovations else obs.dof)
 
-    def _multi_plan(self, rows: tuple[Row, ...]) -> FloatArray:
-        key = tuple(r.blocks for r in rows)
-        G = self._multi_cache.get(key)
-        if G is None:
-            G = np.ascontiguousarray(np.hstack([self._plan(r)[0] for r in rows]))
-            self._multi_cache[key] = G
-        return G
+    def _multi_plan(self, rows: tuple[Row, ...]) -> tuple[FloatArray, tuple[FloatArray, ...], bool]:
+        """(G of all rows side by side, each row's G_h, whether every row reads exactly one
+        state with coefficient 1) for a several-row observation."""
+        key = tuple([r.blocks for r in rows])
+        hit = self._multi_cache.get(key)
+        if hit is None:
+            G_rows = tuple(self._plan(r)[0] for r in rows)
+            unit = all(
+                len(r.blocks) == 1 and r.blocks[0][0] < self.k and r.blocks[0][1] == 1.0
+                for r in rows
+            )
+            hit = (np.ascontiguousarray(np.hstack(G_rows)), G_rows, unit)
+            self._multi_cache[key] = hit
+        return hit
 
     def forget(self, blocks: tuple[int, ...], var: FloatArray) -> None:
         """Decorrelate ``blocks`` and give them the prior variance ``var`` (3, len(blocks))."""

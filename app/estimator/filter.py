@@ -297,7 +297,8 @@ class RelativeEstimator:
         if r:
             return r, None
         obs = camera_observation(m, s)
-        if not bool(np.isfinite(obs.rows[0].z).all() and np.isfinite(obs.rows[0].var).all()):
+        row = obs.rows[0]  # var (3,) is finite where measured; z (3,) must be finite too
+        if not (all(row.measured) and all(map(math.isfinite, row.z.tolist()))):
             return Reason.NON_FINITE, None
         return None, obs
 
@@ -368,9 +369,10 @@ class RelativeEstimator:
             core.predict_to(e.t_s)
             if e.reset:
                 self._forget(e.obs.kind)
-                fused = core.fuse(e.obs, None).applied
+                fused = core.fuse(e.obs, None, innovations=False).applied
             else:
-                fused = core.fuse(e.obs, self._max_nis(e.obs.kind, e.obs.dof)).applied
+                max_nis = self._max_nis(e.obs.kind, e.obs.dof)
+                fused = core.fuse(e.obs, max_nis, innovations=False).applied
             if fused != e.fused:
                 self.counters.replay_flips += 1
                 e.fused = fused

@@ -69,6 +69,24 @@ class Observation:
         return [(r, i) for r, row in enumerate(self.rows) for i in range(3) if row.measured[i]]
 
 
+_FULL3: dict[float, FloatArray] = {}
+
+
+def full3(value: float) -> FloatArray:
+    """``np.full(3, value)``, read-only and shared per value (the models' constant
+    variances: one array per measurement was a measurable share of the fuse path)."""
+    a = _FULL3.get(value)
+    if a is None:
+        a = np.full(3, value)
+        if math.isnan(value):
+            return a  # NaN is no dict key
+        a.setflags(write=False)
+        if len(_FULL3) >= 64:
+            _FULL3.clear()
+        _FULL3[value] = a
+    return a
+
+
 def dense(obs: Observation, n: int) -> tuple[FloatArray, FloatArray, FloatArray]:
     """The paper's form: z (m,), R (m, m) diagonal, H (m, n) over the full state (n = 3k)."""
     k = n // 3

@@ -17,11 +17,16 @@ from app.measurements import InsMeasurement, PhoneGpsFix, PhoneImuSample, TagDet
 _ROTATION_TOL = 1e-3
 
 
+def _shape(a: FloatArray) -> tuple[int, ...]:
+    """``np.shape(a)``, read directly off an array (np.shape's dispatch costs more)."""
+    return a.shape if type(a) is np.ndarray else np.shape(a)
+
+
 def _values(*arrays: FloatArray) -> list[list[float]] | None:
     """The arrays as lists of 3 floats, or None if one is not a 3-vector."""
     out = []
     for a in arrays:
-        if np.shape(a) != (3,):
+        if _shape(a) != (3,):
             return None
         out.append(np.asarray(a, float).tolist())
     return out
@@ -32,7 +37,7 @@ def _finite(*arrays: FloatArray) -> bool:
 
 
 def _all_finite(vs: list[list[float]]) -> bool:
-    return all(math.isfinite(x) for v in vs for x in v)
+    return all(all(map(math.isfinite, v)) for v in vs)
 
 
 def _norm(v: FloatArray) -> float:
@@ -40,16 +45,24 @@ def _norm(v: FloatArray) -> float:
     return math.hypot(*np.asarray(v, float).tolist())
 
 
-def _shape3(*arrays: FloatArray) -> bool:
-    return all(np.shape(a) == (3,) for a in arrays)
+def _matrix_values(R: FloatArray) -> list[float] | None:
+    """The nine entries of a (3, 3) matrix, row major, or None if it is not (3, 3)."""
+    if _shape(R) != (3, 3):
+        return None
+    (a, b, c), (d, e, f), (g, h, i) = np.asarray(R, float).tolist()
+    return [a, b, c, d, e, f, g, h, i]
 
 
 def is_rotation(R: FloatArray) -> bool:
     """True for a proper rotation matrix (orthonormal to 1e-3, determinant +1)."""
-    if np.shape(R) != (3, 3):
-        return False
-    (a, b, c), (d, e, f), (g, h, i) = np.asarray(R, float).tolist()
-    if not all(math.isfinite(v) and abs(v) <= 2.0 for v in (a, b, c, d, e, f, g, h, i)):
+    v = _matrix_values(R)
+    return v is not None and _is_rotation_values(v)
+
+
+def _is_rotation_values(v: list[float]) -> bool:
+    """:func:`is_rotation` on the nine entries of a (3, 3) matrix, row major."""
+    a, b, c, d, e, f, g, h, i = v
+    if not (all(map(math.isfinite, v)) and max(map(abs, v)) <= 2.0):
         return False
     tol = _ROTATION_TOL
     # R'R = I, column by column
@@ -121,20 +134,28 @@ def check_position(p_ned_m: FloatArray, s: EstimatorSettings) -> Reason | None:
 
 def check_tag(m: TagDetection, s: EstimatorSettings) -> Reason | None:
     """Refusal reason of a tag detection, or None."""
-    if not math.isfinite(m.t_s) or not _shape3(m.p_tag_cam_m) or not _finite(m.p_tag_cam_m):
+    # Each array is read once into floats (one detection per camera frame; numpy calls on
+    # 3-vectors were most of this check's cost).
+    if not math.isfinite(m.t_s):
         return Reason.NON_FINITE
-    if np.shape(m.R_ned_from_cam) != (3, 3) or not _finite(m.R_ned_from_cam):
+    p = _values(m.p_tag_cam_m)
+    if p is None or not _all_finite(p):
         return Reason.NON_FINITE
-    if not is_rotation(m.R_ned_from_cam):
+    R = _matrix_values(m.R_ned_from_cam)
+    if R is None or not all(map(math.isfinite, R)):
+        return Reason.NON_FINITE
+    if not _is_rotation_values(R):
         return Reason.BAD_ROTATION
     if m.sigma_m is not None and not (math.isfinite(m.sigma_m) and m.sigma_m > 0.0):
         return Reason.OUT_OF_RANGE
-    rng = _norm(m.p_tag_cam_m)
-    if float(m.p_tag_cam_m[2]) <= 0.0 or rng > s.camera_max_range_m:
+    px, py, pz = p[0]
+    rng = math.hypot(px, py, pz)
+    if pz <= 0.0 or rng > s.camera_max_range_m:
         return Reason.OUT_OF_RANGE  # behind the camera, or farther than any camera sees
     if m.lever_arm_body_m is not None:
         if m.R_ned_from_body is None or not is_rotation(m.R_ned_from_body):
             return Reason.BAD_ROTATION
-        if not _shape3(m.lever_arm_body_m) or not _finite(m.lever_arm_body_m):
+        lever = _values(m.lever_arm_body_m)
+        if lever is None or not _all_finite(lever):
             return Reason.NON_FINITE
     return None

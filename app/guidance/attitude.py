@@ -56,9 +56,11 @@ def attitude_from_accel(
     The horizontal force f = m a_h + k_d v|v| is rotated into the yaw frame; its norm is
     limited to m g tan(max_tilt) keeping its direction, which limits the tilt exactly.
     """
-    drag = drag_force_n(v_ned_m_s, kd_kg_per_m)
-    f_n = mass_kg * float(a_h_ned_m_s2[0]) + float(drag[0])
-    f_e = mass_kg * float(a_h_ned_m_s2[1]) + float(drag[1])
+    # The horizontal drag terms k_d v|v| (as drag_force_n, on floats: only two are needed).
+    vn, ve = float(v_ned_m_s[0]), float(v_ned_m_s[1])
+    drag_n, drag_e = kd_kg_per_m * vn * abs(vn), kd_kg_per_m * ve * abs(ve)
+    f_n = mass_kg * float(a_h_ned_m_s2[0]) + drag_n
+    f_e = mass_kg * float(a_h_ned_m_s2[1]) + drag_e
     f_max = mass_kg * g_m_s2 * math.tan(max_tilt_rad)
     f_norm = math.hypot(f_n, f_e)
     limited = f_norm > f_max
@@ -70,7 +72,7 @@ def attitude_from_accel(
     f_y = -s * f_n + c * f_e
     pitch = -math.atan(f_x / (mass_kg * g_m_s2))
     roll = math.atan(math.cos(pitch) * f_y / (mass_kg * g_m_s2))
-    a_flown = np.array([(f_n - float(drag[0])) / mass_kg, (f_e - float(drag[1])) / mass_kg, 0.0])
+    a_flown = np.array([(f_n - drag_n) / mass_kg, (f_e - drag_e) / mass_kg, 0.0])
     return AttitudeCommand(roll, pitch, limited, a_flown)
 
 

@@ -28,6 +28,7 @@ from app.guidance.laws import (
     pn_accel,
     saturate,
     slew,
+    vec_norm,
 )
 from app.measurements import AttitudeSetpoint
 
@@ -180,9 +181,8 @@ class GuidanceController:
         u_h = horizontal(est.p_rel_ned_m)
         unwinding = float(np.dot(u_h, self._integral)) < 0.0
         in_zone = (
-            float(np.linalg.norm(u_h)) <= s.pid_integral_zone_m
-            and float(np.linalg.norm(horizontal(est.v_rel_ned_m_s)))
-            <= s.pid_integral_max_rel_speed_m_s
+            vec_norm(u_h) <= s.pid_integral_zone_m
+            and vec_norm(horizontal(est.v_rel_ned_m_s)) <= s.pid_integral_max_rel_speed_m_s
         )
         if dt > 0.0 and in_zone and (not self._saturated or unwinding):
             self._integral = self._integral + u_h * dt
@@ -319,9 +319,9 @@ class GuidanceController:
         (and the cut is allowed) only while it holds.
         """
         s, af = self.settings, self.airframe
-        d_h = float(np.linalg.norm(horizontal(est.p_rel_ned_m)))
-        v_h = float(np.linalg.norm(horizontal(est.v_rel_ned_m_s)))
-        v_pad = float(np.linalg.norm(horizontal(est.v_a_ned_m_s)))
+        d_h = vec_norm(horizontal(est.p_rel_ned_m))
+        v_h = vec_norm(horizontal(est.v_rel_ned_m_s))
+        v_pad = vec_norm(horizontal(est.v_a_ned_m_s))
         drag_tilt = math.atan2(af.drag_kd_kg_per_m * v_pad * v_pad, af.mass_kg * G_M_S2)
         return (
             tag_age_s is not None
@@ -340,9 +340,7 @@ class GuidanceController:
     def _yaw(self, mode: GuidanceMode, est: Estimate, dt: float, yaw_rad: float | None) -> float:
         s = self.settings
         v_a_h = horizontal(est.v_a_ned_m_s)
-        follow = (
-            mode in _TRACKING_MODES and float(np.linalg.norm(v_a_h)) >= s.yaw_follow_min_speed_m_s
-        )
+        follow = mode in _TRACKING_MODES and vec_norm(v_a_h) >= s.yaw_follow_min_speed_m_s
         if self._yaw_cmd is None:
             if yaw_rad is not None and math.isfinite(yaw_rad):
                 self._yaw_cmd = wrap_pi(yaw_rad)
@@ -380,7 +378,7 @@ class GuidanceController:
         self._t_last = t_s
 
         u, u_dot = est.p_rel_ned_m, est.v_rel_ned_m_s
-        d_h = float(np.linalg.norm(horizontal(u)))
+        d_h = vec_norm(horizontal(u))
 
         # Law selection with hysteresis. Bumpless transfer: at a change, the difference
         # between the last command and the new law's is kept as an offset that fades out
@@ -411,9 +409,7 @@ class GuidanceController:
             af.drag_kd_kg_per_m,
             self._max_tilt_rad,
         )
-        self._saturated = att.tilt_limited or bool(
-            np.linalg.norm(a_req) > s.max_horizontal_accel_m_s2
-        )
+        self._saturated = att.tilt_limited or bool(vec_norm(a_req) > s.max_horizontal_accel_m_s2)
 
         # Vertical: PD on the height reference plus feed-forward; hover thrust refined.
         tilt_cmd = math.acos(max(-1.0, min(1.0, math.cos(att.roll_rad) * math.cos(att.pitch_rad))))
@@ -482,9 +478,9 @@ class GuidanceController:
             mode=mode,
             law=law,
             blend=w,
-            distance_m=float(np.linalg.norm(u)),
+            distance_m=vec_norm(u),
             horizontal_error_m=d_h,
-            rel_speed_h_m_s=float(np.linalg.norm(horizontal(u_dot))),
+            rel_speed_h_m_s=vec_norm(horizontal(u_dot)),
             height_above_pad_m=h,
             height_ref_m=h_ref,
             descent_paused=paused,

@@ -21,12 +21,28 @@ def horizontal(v_ned: FloatArray) -> FloatArray:
     return np.array([float(v_ned[0]), float(v_ned[1]), 0.0])
 
 
+def vec_norm(v: FloatArray) -> float:
+    """``np.linalg.norm(v)``: for a 1-D float64 array numpy computes sqrt(v . v), done here
+    directly (the same number, without norm's checks and dispatch)."""
+    if type(v) is np.ndarray and v.dtype == np.float64 and v.ndim == 1:
+        return math.sqrt(v.dot(v))
+    return float(np.linalg.norm(v))
+
+
 def saturate(v: FloatArray, limit: float) -> FloatArray:
     """``v`` scaled down (direction kept) so that its norm is at most ``limit``."""
-    n = float(np.linalg.norm(v))
+    n = vec_norm(v)
     if n <= limit or n < _EPS:
         return np.asarray(v, dtype=np.float64)
     return np.asarray(v, dtype=np.float64) * (limit / n)
+
+
+def _cross(a: FloatArray, b: FloatArray) -> tuple[float, float, float]:
+    """``np.cross`` of two 3-vectors on floats: the same products and differences (np.cross
+    spends ~16 us per call on axis handling, this ~0.5 us)."""
+    a0, a1, a2 = np.asarray(a, dtype=np.float64).tolist()
+    b0, b1, b2 = np.asarray(b, dtype=np.float64).tolist()
+    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
 
 
 def los_rate(u: FloatArray, u_dot: FloatArray) -> FloatArray:
@@ -34,7 +50,8 @@ def los_rate(u: FloatArray, u_dot: FloatArray) -> FloatArray:
     uu = float(np.dot(u, u))
     if uu < _EPS:
         return np.zeros(3)
-    return np.asarray(np.cross(u, u_dot) / uu)
+    cx, cy, cz = _cross(u, u_dot)
+    return np.array([cx / uu, cy / uu, cz / uu])
 
 
 def pn_accel(u: FloatArray, u_dot: FloatArray, lambda_: float) -> FloatArray:
@@ -43,12 +60,13 @@ def pn_accel(u: FloatArray, u_dot: FloatArray, lambda_: float) -> FloatArray:
     Horizontal only: u and u_dot are projected on the north/east plane first.
     """
     uh, udh = horizontal(u), horizontal(u_dot)
-    n = float(np.linalg.norm(uh))
+    n = vec_norm(uh)
     if n < _EPS:
         return np.zeros(3)
     omega = los_rate(uh, udh)
-    a = -lambda_ * float(np.linalg.norm(udh)) * np.cross(uh / n, omega)
-    return horizontal(a)
+    k = -lambda_ * vec_norm(udh)
+    ax, ay, _ = _cross(uh / n, omega)
+    return np.array([k * ax, k * ay, 0.0])
 
 
 def closing_pd(
@@ -67,7 +85,7 @@ def closing_pd(
     state, min(K_p/K_d |u|, v_max), stays flyable far away yet overtakes the car.
     """
     uh, udh = horizontal(u), horizontal(u_dot)
-    n = float(np.linalg.norm(uh))
+    n = vec_norm(uh)
     if n < _EPS:
         return np.zeros(3)
     e = uh / n
@@ -88,7 +106,18 @@ def pid_accel(
     ``u_dot`` is the filter's relative velocity, never a differentiated position.
     ``integral_m_s`` is int(u) dt, kept (and anti-windup limited) by the caller.
     """
-    return horizontal(kp_1_s2 * u + ki_1_s3 * integral_m_s + kd_1_s * u_dot)
+    # Per component on floats (the same products and sums, in the same order, as the numpy
+    # expression kp u + ki int(u) + kd u_dot; a 3-vector is too small for numpy to pay off).
+    ux, uy = float(u[0]), float(u[1])
+    ix, iy = float(integral_m_s[0]), float(integral_m_s[1])
+    dx, dy = float(u_dot[0]), float(u_dot[1])
+    return np.array(
+        [
+            kp_1_s2 * ux + ki_1_s3 * ix + kd_1_s * dx,
+            kp_1_s2 * uy + ki_1_s3 * iy + kd_1_s * dy,
+            0.0,
+        ]
+    )
 
 
 def blend_weight(t_since_switch_s: float, blend_s: float) -> float:

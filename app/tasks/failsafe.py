@@ -44,21 +44,34 @@ class ConsistencyMonitor:
     def __init__(self, s: FailsafeSettings) -> None:
         self.s = s
         self._hist: dict[str, deque[tuple[float, bool]]] = {}
+        # Rejected updates now in each source's window: a running count (kept as updates
+        # enter and leave the window) instead of a sum over the window on every check.
+        self._rejected: dict[str, int] = {}
         self.tripped = False
 
     def record(self, t_s: float, source: str, rejected: bool) -> None:
-        q = self._hist.setdefault(source, deque())
+        q = self._hist.get(source)
+        if q is None:
+            q = self._hist[source] = deque()
+            self._rejected[source] = 0
+        rejected = bool(rejected)
         q.append((t_s, rejected))
+        if rejected:
+            self._rejected[source] += 1
 
     def fraction_rejected(self, t_s: float, source: str) -> tuple[int, float]:
         """(updates in the window, fraction of them rejected) for ``source``."""
         q = self._hist.get(source)
         if not q:
             return 0, 0.0
-        while q and q[0][0] < t_s - self.s.inconsistency_window_s:
-            q.popleft()
+        start = t_s - self.s.inconsistency_window_s
+        dropped = 0
+        while q and q[0][0] < start:
+            dropped += q.popleft()[1]
+        rejected = self._rejected[source] - dropped
+        self._rejected[source] = rejected
         n = len(q)
-        return n, (sum(1 for _, r in q if r) / n if n else 0.0)
+        return n, (rejected / n if n else 0.0)
 
     def update(self, t_s: float) -> FailsafeEvent | None:
         if self.tripped:

@@ -40,11 +40,11 @@ def camera_sigma_m(m: TagDetection, settings: EstimatorSettings) -> float:
 def p_drone_rel_tag_ned_m(m: TagDetection) -> FloatArray:
     """p_m - p_a in NED from the detection (3,)."""
     R = np.asarray(m.R_ned_from_cam, float)
-    rel = -(R @ np.asarray(m.p_tag_cam_m, float))
+    rel = -R.dot(np.asarray(m.p_tag_cam_m, float))
     if m.lever_arm_body_m is not None:
         if m.R_ned_from_body is None:
             raise ValueError("a camera lever arm needs R_ned_from_body")
-        rel = rel - np.asarray(m.R_ned_from_body, float) @ np.asarray(m.lever_arm_body_m, float)
+        rel = rel - np.asarray(m.R_ned_from_body, float).dot(np.asarray(m.lever_arm_body_m, float))
     return rel
 
 

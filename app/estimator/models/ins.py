@@ -10,7 +10,7 @@ import numpy as np
 
 from app.estimator.config import EstimatorSettings
 from app.estimator.models import ModelOutput, model_output
-from app.estimator.observation import MeasurementKind, Observation, Row
+from app.estimator.observation import MeasurementKind, Observation, Row, full3
 from app.estimator.process import BLK_A_M, BLK_P_M, BLK_V_M
 from app.frames import FloatArray
 from app.measurements import FlightPhase, InsMeasurement
@@ -36,9 +36,9 @@ def ins_observation(
         MeasurementKind.INS,
         m.t_s,
         (
-            Row(H_P_M, np.asarray(m.p_ned_m, float), np.full(3, settings.ins_sigma_p_m**2)),
-            Row(H_V_M, np.asarray(m.v_ned_m_s, float), np.full(3, sv * sv)),
-            Row(H_A_M, np.asarray(m.a_ned_m_s2, float), np.full(3, settings.ins_sigma_a_m_s2**2)),
+            Row(H_P_M, np.asarray(m.p_ned_m, float), full3(settings.ins_sigma_p_m**2)),
+            Row(H_V_M, np.asarray(m.v_ned_m_s, float), full3(sv * sv)),
+            Row(H_A_M, np.asarray(m.a_ned_m_s2, float), full3(settings.ins_sigma_a_m_s2**2)),
         ),
     )
 

@@ -10,7 +10,7 @@ import numpy as np
 
 from app.estimator.config import EstimatorSettings
 from app.estimator.models import ModelOutput, model_output
-from app.estimator.observation import MeasurementKind, Observation, Row
+from app.estimator.observation import MeasurementKind, Observation, Row, full3
 from app.estimator.process import BLK_A_A, BLK_C
 from app.frames import FloatArray
 from app.measurements import PhoneImuSample
@@ -21,7 +21,7 @@ H_A_A_BIAS = ((BLK_A_A, 1.0), (BLK_C, 1.0))
 
 def phone_imu_observation(m: PhoneImuSample, settings: EstimatorSettings) -> Observation:
     """One row a_a (+ c) with variance phone_imu_sigma^2 per axis."""
-    var = np.full(3, settings.phone_imu_sigma_m_s2**2)
+    var = full3(settings.phone_imu_sigma_m_s2**2)
     return Observation(
         MeasurementKind.PHONE_IMU, m.t_s, (Row(H_A_A_BIAS, np.asarray(m.a_ned_m_s2, float), var),)
     )
