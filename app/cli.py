@@ -278,7 +278,7 @@ def demo_cmd(
     bundled PX4-like autopilot and simulated world; prints each phase and the outcome."""
     import asyncio
 
-    from sim.demo import demo_scenario, format_event, run_demo
+    from sim.demo import CAMERA_MODES, demo_scenario, format_event, run_demo
     from sim.scenario import ScenarioError
 
     if phone not in ("phone_link", "udp"):
@@ -287,8 +287,9 @@ def demo_cmd(
     if ins not in ("truth", "scenario"):
         typer.echo("rooflander: --ins must be 'truth' or 'scenario'", err=True)
         raise typer.Exit(2)
-    if cameras not in ("rendered", "geometric"):
-        typer.echo("rooflander: --cameras must be 'rendered' or 'geometric'", err=True)
+    if cameras not in CAMERA_MODES:
+        modes = " or ".join(f"'{m}'" for m in CAMERA_MODES)
+        typer.echo(f"rooflander: --cameras must be {modes}", err=True)
         raise typer.Exit(2)
     try:
         sc = demo_scenario(scenario, speed_kmh)

@@ -411,6 +411,17 @@ def stabilised(s: Situation) -> bool:
     return t0 is not None and stable_now(s) and s.i.t_s - t0 >= s.m.descent_dwell_s
 
 
+def retry_left(s: Situation) -> bool:
+    """A climb-back retry of the descent is still allowed (``max_descent_retries``)."""
+    return s.c.descent_retries < s.m.max_descent_retries
+
+
+def descent_too_long(s: Situation) -> bool:
+    """The descent has lasted ``descent_timeout_s`` (the cut gate kept it paused, e.g. the
+    drone too tilted to cut)."""
+    return s.in_state_s > s.m.descent_timeout_s
+
+
 def descent_unsafe(s: Situation) -> bool:
     """During descent: tag lost too long, error or relative speed too large, no (finite)
     height, or at cut height but too far off the pad's centre to cut."""
@@ -435,23 +446,22 @@ def descent_unsafe(s: Situation) -> bool:
 
 def descent_unsafe_retry_left(s: Situation) -> bool:
     """Descent unsafe and a climb-back retry is still allowed."""
-    return descent_unsafe(s) and s.c.descent_retries < s.m.max_descent_retries
+    return descent_unsafe(s) and retry_left(s)
 
 
 def descent_unsafe_no_retry_left(s: Situation) -> bool:
     """Descent unsafe and the retries are used up."""
-    return descent_unsafe(s) and s.c.descent_retries >= s.m.max_descent_retries
+    return descent_unsafe(s) and not retry_left(s)
 
 
 def descent_too_long_retry_left(s: Situation) -> bool:
-    """The descent has lasted ``descent_timeout_s`` (the cut gate kept it paused, e.g. the
-    drone too tilted to cut) and a climb-back retry is still allowed."""
-    return s.in_state_s > s.m.descent_timeout_s and s.c.descent_retries < s.m.max_descent_retries
+    """The descent has lasted too long and a climb-back retry is still allowed."""
+    return descent_too_long(s) and retry_left(s)
 
 
 def descent_too_long_no_retry_left(s: Situation) -> bool:
-    """The descent has lasted ``descent_timeout_s`` and the retries are used up."""
-    return s.in_state_s > s.m.descent_timeout_s and s.c.descent_retries >= s.m.max_descent_retries
+    """The descent has lasted too long and the retries are used up."""
+    return descent_too_long(s) and not retry_left(s)
 
 
 def at_cut_height(s: Situation) -> bool:
@@ -734,11 +744,7 @@ class MissionMachine:
         if rows is None:
             rows = tuple(tr for tr in self.transitions if previous in tr.sources)
             self._rows_from[previous] = rows
-        fired: Transition | None = None
-        for tr in rows:
-            if tr.guard(sit):
-                fired = tr
-                break
+        fired = next((tr for tr in rows if tr.guard(sit)), None)
         if fired is not None:
             ctx = self._enter(ctx, fired, inputs)
         self.context = ctx

@@ -375,14 +375,14 @@ class DemoWorld:
                 m2 = w.imu.sample(tr)
                 if m2 is not None:
                     self._push(m2.t_arrival_s or m2.t_s, m2)
+        if self.cfg.cameras == "rendered":
+            return  # the application renders and detects from the truth instead
         R_nb_ins = w.ins.attitude(tr)
         cams = (
             (sc.gimbal_camera, w.gimbal_camera, CameraId.GIMBAL),
             (sc.bottom_camera, w.bottom_camera, CameraId.BOTTOM),
         )
         for spec, cam, cid in cams:
-            if self.cfg.cameras == "rendered":
-                break  # the application renders and detects from the truth instead
             if not spec.enabled or not cam.due(t):
                 continue
             if cid is CameraId.GIMBAL:

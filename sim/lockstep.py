@@ -519,8 +519,7 @@ _CAMERA_SOURCE = {c: f"camera_{c.value}" for c in CameraId}
 def _kind(m: Measurement) -> str:
     """Source name for the consistency monitor (as app/tasks/estimator.py names them)."""
     if isinstance(m, TagDetection):
-        name = _CAMERA_SOURCE.get(m.camera)
-        return f"camera_{m.camera.value}" if name is None else name
+        return _CAMERA_SOURCE[m.camera]
     return type(m).__name__
 
 

@@ -376,27 +376,16 @@ class TagCamera(Sensor):
     def _corner_pixels(
         self, corners_cam_m: list[tuple[float, float, float]]
     ) -> tuple[list[float], list[float]] | None:
-        """(u, v) pixels of the corners as :meth:`_pixel` gives them (the loop inlined: four
-        corners per tag per frame), or None if one is behind a pinhole camera."""
-        cx, cy, f = self.cx, self.cy, self.f_px
+        """(u, v) pixels of the corners (:meth:`_pixel`), or None if one is behind a pinhole
+        camera."""
         us: list[float] = []
         vs: list[float] = []
-        if self._pinhole:
-            for x, y, z in corners_cam_m:
-                if z <= 1e-6:
-                    return None
-                us.append(cx + f * x / z)
-                vs.append(cy + f * y / z)
-            return us, vs
         for x, y, z in corners_cam_m:
-            rho = math.sqrt(x * x + y * y)
-            if rho < 1e-12:
-                us.append(cx)
-                vs.append(cy)
-                continue
-            k = f * math.atan2(rho, z) / rho
-            us.append(cx + k * x)
-            vs.append(cy + k * y)
+            uv = self._pixel(x, y, z)
+            if uv is None:
+                return None
+            us.append(uv[0])
+            vs.append(uv[1])
         return us, vs
 
     def _in_image(self, us: list[float], vs: list[float]) -> bool:

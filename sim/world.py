@@ -263,22 +263,20 @@ class World:
     def sample_sensors(self, cameras_enabled: bool = True) -> None:
         """Take every sample that is due now and queue it for its arrival time."""
         t = self.t_s
-        # Sensor.due's own test, made here first: most physics steps sample nothing.
-        t_due = t + 1e-9
         tr = self.truth
-        if t_due >= self.ins.next_t_s and self.ins.due(t):
+        if self.ins.due(t):
             self._push(self.ins.sample(tr))
         sc = self.scenario
-        if t_due >= self.gps.next_t_s and sc.phone_gps.enabled and self.gps.due(t):
+        if sc.phone_gps.enabled and self.gps.due(t):
             self._push(self.gps.sample(tr))
-        if t_due >= self.imu.next_t_s and sc.phone_imu.enabled and self.imu.due(t):
+        if sc.phone_imu.enabled and self.imu.due(t):
             self._push(self.imu.sample(tr))
         if not cameras_enabled:
             return
         gc, bc = self.gimbal_camera, self.bottom_camera
-        if t_due >= gc.next_t_s and sc.gimbal_camera.enabled and gc.due(t):
+        if sc.gimbal_camera.enabled and gc.due(t):
             self._push(gc.sample(tr, self.gimbal.R_ned_from_cam, self.ins.attitude(tr)))
-        if t_due >= bc.next_t_s and sc.bottom_camera.enabled and bc.due(t):
+        if sc.bottom_camera.enabled and bc.due(t):
             R_nb_ins = self.ins.attitude(tr)
             self._push(
                 bc.sample(

@@ -376,10 +376,6 @@ class FlightRecorder:
         if callable(close):
             close()
 
-    def next_seq(self) -> int:
-        """The next call number of the estimator and guidance call sequence."""
-        return next(self._seq)
-
     def record_call(self, write: Callable[[int], None]) -> int:
         """Number a call and write its record as one step: the estimator's thread and the
         event loop both record calls, and ``rooflander replay`` needs them in order."""

@@ -112,7 +112,9 @@ async def estimator_task(
             )
             new_phase = None
             for m, status, took_s in tick.fused:
-                _account(ctx, consistency, now, version, m, status, took_s, slow_s, tick)
+                _account(
+                    ctx, consistency, now, version, m, status, took_s, slow_s, tick.initialized
+                )
             if tick.estimate is None:
                 continue
             ctx.estimate = tick.estimate
@@ -133,7 +135,7 @@ def _account(
     status: FusionStatus,
     took_s: float,
     slow_s: float,
-    tick: TickResult,
+    initialized: bool,
 ) -> None:
     """One fusion's bookkeeping on the event loop: counts, consistency, tag age, latency."""
     kind = status.kind.value
@@ -148,7 +150,7 @@ def _account(
         )
     counts = ctx.fusion_counts.setdefault(kind, [0, 0])
     counts[0 if status.fused else 1] += 1
-    if tick.initialized:
+    if initialized:
         consistency.record(now, kind, inconsistent(status))
     # The tag counts as seen only when the filter accepted the detection.
     last_tag = ctx.last_tag_t_s
